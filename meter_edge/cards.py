@@ -1,0 +1,172 @@
+"""Model cards: what a runtime needs to use a METER model correctly. Torch-free.
+
+A card travels with the model: export writes it into the ONNX file's ``metadata_props``
+(key ``meter_edge.card``) and a sidecar ``.json``; the runtime reads it back with ``json.loads``.
+The preprocessing facts of the official checkpoints come from ../shared/spec/architecture.md
+("Pre- and post-processing"): the NYU checkpoints take per-image standardized input and
+answer in centimetres, the KITTI ones take x/255 and answer in decimetres.
+"""
+import json
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, Dict, Optional, Tuple
+
+from ._version import __version__
+from .errors import ModelCardError, UsageError
+from .sizes import check_input_size
+
+CARD_METADATA_KEY = "meter_edge.card"
+
+# Metres per output unit.
+UNITS = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}
+NORMALIZATIONS = ("standardize", "unit", "imagenet")
+INTERPOLATIONS = ("area", "linear", "nearest", "cubic")
+PRECISIONS = ("fp32", "fp16")
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """Per-dataset facts shared by its checkpoints (and by eval/train defaults).
+
+    intrinsics: pinhole (fx, fy, cx, cy) at ``intrinsics_size`` (W, H), the dataset's camera;
+    scaled to the image at hand when writing point clouds.
+    """
+
+    name: str
+    input_size: Tuple[int, int]
+    normalization: str
+    output_unit: str
+    depth_cap_m: float
+    min_depth_m: float
+    intrinsics: Tuple[float, float, float, float]
+    intrinsics_size: Tuple[int, int]
+    interpolation: str = "area"
+
+
+DATASETS = {
+    # NYU Depth v2 Kinect colour camera (the intrinsics of the NYU toolbox), 640x480.
+    "nyu": DatasetConfig("nyu", (192, 256), "standardize", "cm", 10.0, 1e-3,
+                         (518.8579, 519.4696, 325.5824, 253.7362), (640, 480)),
+    # KITTI raw 2011_09_26 P_rect_02, 1242x375.
+    "kitti": DatasetConfig("kitti", (192, 636), "unit", "dm", 80.0, 1e-3,
+                           (721.5377, 721.5377, 609.5593, 172.854), (1242, 375)),
+}
+DATASET_NAMES = tuple(DATASETS)
+
+
+def get_dataset(name: str) -> DatasetConfig:
+    key = str(name).strip().lower()
+    try:
+        return DATASETS[key]
+    except KeyError:
+        raise UsageError("unknown dataset %r: choose one of %s" % (name, ", ".join(DATASET_NAMES))) from None
+
+
+@dataclass(frozen=True)
+class ModelCard:
+    """Everything needed to feed a METER model and read its answer.
+
+    input_size is (H, W); channel_order is the order the network expects ("rgb");
+    output_unit is what the raw output means (``UNITS``); depth_cap_m clamps predictions.
+    Export-time fields (opset, precision, checkpoint_sha256) are None before export.
+    """
+
+    variant: str
+    dataset: str
+    input_size: Tuple[int, int]
+    interpolation: str
+    normalization: str
+    output_unit: str
+    depth_cap_m: float
+    min_depth_m: float = 1e-3
+    channel_order: str = "rgb"
+    checkpoint: Optional[str] = None
+    checkpoint_sha256: Optional[str] = None
+    opset: Optional[int] = None
+    precision: str = "fp32"
+    normalization_in_graph: bool = False
+    meter_edge_version: str = field(default=__version__)
+
+    def __post_init__(self):
+        _validate(self)
+
+    @property
+    def metres_per_unit(self) -> float:
+        return UNITS[self.output_unit]
+
+    @property
+    def depth_cap_units(self) -> float:
+        return self.depth_cap_m / self.metres_per_unit
+
+    def with_overrides(self, **overrides: Any) -> "ModelCard":
+        """A copy with the given fields replaced (None values are ignored)."""
+        clean = {k: v for k, v in overrides.items() if v is not None}
+        unknown = set(clean) - {f.name for f in fields(self)}
+        if unknown:
+            raise UsageError("unknown model card field(s): %s" % ", ".join(sorted(unknown)))
+        if "input_size" in clean:
+            clean["input_size"] = tuple(int(v) for v in clean["input_size"])
+        return replace(self, **clean)
+
+    def to_dict(self) -> Dict[str, Any]:
+        d = asdict(self)
+        d["input_size"] = list(self.input_size)
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: Dict[str, Any], source: str = "model card") -> "ModelCard":
+        if not isinstance(data, dict):
+            raise ModelCardError("%s is not a JSON object" % source)
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ModelCardError("%s has unknown field(s) %s: was it written by a newer meter-edge?"
+                                 % (source, ", ".join(unknown)))
+        try:
+            data = dict(data)
+            data["input_size"] = tuple(int(v) for v in data["input_size"])
+            return cls(**data)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelCardError("%s is malformed (%s): re-export the model" % (source, exc)) from None
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "model card") -> "ModelCard":
+        try:
+            data = json.loads(text)
+        except ValueError:
+            raise ModelCardError("%s is not valid JSON: re-export the model" % source) from None
+        return cls.from_dict(data, source)
+
+
+def _validate(card: ModelCard) -> None:
+    def bad(name, value, allowed):
+        raise ModelCardError("model card field %s=%r is invalid: use one of %s" % (name, value, ", ".join(allowed)))
+
+    if card.output_unit not in UNITS:
+        bad("output_unit", card.output_unit, UNITS)
+    if card.normalization not in NORMALIZATIONS:
+        bad("normalization", card.normalization, NORMALIZATIONS)
+    if card.interpolation not in INTERPOLATIONS:
+        bad("interpolation", card.interpolation, INTERPOLATIONS)
+    if card.precision not in PRECISIONS:
+        bad("precision", card.precision, PRECISIONS)
+    if card.channel_order not in ("rgb", "bgr"):
+        bad("channel_order", card.channel_order, ("rgb", "bgr"))
+    if not (card.depth_cap_m > card.min_depth_m >= 0):
+        raise ModelCardError("model card needs depth_cap_m > min_depth_m >= 0, got %r and %r"
+                             % (card.depth_cap_m, card.min_depth_m))
+    if card.variant != "test":
+        check_input_size(card.input_size)
+
+
+def official_card(variant: str, dataset: str) -> ModelCard:
+    """The card of the authors' checkpoint for ``variant`` trained on ``dataset``."""
+    from .variants import get_variant
+
+    v = get_variant(variant)
+    d = get_dataset(dataset)
+    return ModelCard(variant=v.name, dataset=d.name, input_size=d.input_size, interpolation=d.interpolation,
+                     normalization=d.normalization, output_unit=d.output_unit, depth_cap_m=d.depth_cap_m,
+                     min_depth_m=d.min_depth_m, checkpoint="%s-%s" % (d.name, v.name))

@@ -1,0 +1,111 @@
+"""Loading checkpoints safely into METER (torch side).
+
+Always ``torch.load(..., weights_only=True)``: a pickle that would run code is refused.
+Accepts the authors' plain state dicts and, for convenience, dicts that wrap one under
+"state_dict" or "model" (meter-edge's training resume files).
+"""
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Dict, Optional, Union
+
+import torch
+
+from . import weights as official
+from .errors import CheckpointError
+from .variants import VARIANTS
+
+
+def load_checkpoint(path: Union[str, Path]) -> Dict[str, torch.Tensor]:
+    """Read a state dict from ``path`` with weights_only=True; raise CheckpointError if unsafe/broken."""
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError("checkpoint %s does not exist: give a file path or an official name "
+                              "such as nyu-xxs (see `meter-edge weights list`)" % p)
+    if p.stat().st_size == 0:
+        raise CheckpointError("checkpoint %s is empty (0 bytes): download it again" % p)
+    try:
+        obj = torch.load(str(p), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else ""
+        if "weights_only" in str(exc) or "Unsupported global" in str(exc) or "GLOBAL" in str(exc):
+            raise CheckpointError("refusing %s: it is a pickle that would execute code (weights_only load "
+                                  "failed); only plain state dicts are accepted" % p) from None
+        raise CheckpointError("%s is not a PyTorch checkpoint (%s)" % (p, msg)) from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        if "weights_only" in str(exc):
+            raise CheckpointError("refusing %s: it is a pickle that would execute code; only plain state "
+                                  "dicts are accepted" % p) from None
+        raise CheckpointError("%s is truncated or not a PyTorch checkpoint (%s): download it again"
+                              % (p, first[:160])) from None
+    if isinstance(obj, dict) and not _is_state_dict(obj):
+        for key in ("state_dict", "model"):
+            if isinstance(obj.get(key), dict) and _is_state_dict(obj[key]):
+                obj = obj[key]
+                break
+    if not isinstance(obj, dict) or not _is_state_dict(obj):
+        raise CheckpointError("%s holds no state dict of tensors: is it a METER checkpoint?" % p)
+    # Some training scripts save from DataParallel/DDP with a "module." prefix.
+    if all(k.startswith("module.") for k in obj):
+        obj = {k[len("module."):]: v for k, v in obj.items()}
+    return dict(obj)
+
+
+def _is_state_dict(obj: dict) -> bool:
+    return bool(obj) and all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in obj.items())
+
+
+def _shapes_of_variant(name: str) -> Dict[str, tuple]:
+    from .model import METER
+
+    return {k: tuple(v.shape) for k, v in METER(VARIANTS[name]).state_dict().items()}
+
+
+def detect_variant(state_dict: Dict[str, torch.Tensor]) -> Optional[str]:
+    """The variant whose keys and shapes this state dict has exactly, or None."""
+    shapes = {k: tuple(v.shape) for k, v in state_dict.items()}
+    for name in VARIANTS:
+        if shapes == _shapes_of_variant(name):
+            return name
+    return None
+
+
+def resolve_weights(weights: Union[str, Path]) -> Path:
+    """A path for ``weights``: an existing file, or an official name resolved through the cache."""
+    p = Path(str(weights)).expanduser()
+    if p.is_file():
+        return p
+    if official.is_official_name(str(weights)) and not p.exists():
+        return official.resolve(str(weights))
+    raise CheckpointError("checkpoint %s does not exist: give a file path or an official name such as "
+                          "nyu-xxs (see `meter-edge weights list`)" % weights)
+
+
+def load_weights_into(model: torch.nn.Module, weights: Union[str, Path, dict]) -> Path:
+    """Load ``weights`` (path, official name or state dict) into ``model`` with strict=True."""
+    path = None
+    if isinstance(weights, dict):
+        sd = weights
+        source = "state dict"
+    else:
+        if official.is_official_name(str(weights)) and not Path(str(weights)).exists():
+            ck = official.get_official(str(weights))
+            if ck.variant != model.variant:
+                raise CheckpointError("official checkpoint %s is a METER-%s, not %s: pass --variant %s"
+                                      % (ck.name, ck.variant, model.variant, ck.variant))
+        path = resolve_weights(weights)
+        sd = load_checkpoint(path)
+        source = str(path)
+    own = model.state_dict()
+    mismatch = [k for k in own if k not in sd or tuple(sd[k].shape) != tuple(own[k].shape)]
+    extra = [k for k in sd if k not in own]
+    if mismatch or extra:
+        found = detect_variant(sd)
+        if found is not None:
+            raise CheckpointError("%s is a METER-%s checkpoint, not %s: pass --variant %s"
+                                  % (source, found, model.variant, found))
+        raise CheckpointError("%s does not fit METER-%s: %d missing or mis-shaped keys (first: %s), %d unexpected"
+                              % (source, model.variant, len(mismatch), (mismatch or extra)[0], len(extra)))
+    model.load_state_dict(sd, strict=True)
+    return path

@@ -1,0 +1,63 @@
+"""Shared CLI plumbing: error mapping, JSON output, option types. Torch-free.
+
+Commands parse, make one library call and format. Library errors (MeterEdgeError) become one
+line on stderr and a non-zero exit; no traceback.
+"""
+import functools
+import json
+import sys
+from enum import Enum
+from typing import Any, Callable
+
+import typer
+
+from ..cards import DATASET_NAMES
+from ..errors import MeterEdgeError
+from ..variants import VARIANT_NAMES
+
+Variant = Enum("Variant", {n: n for n in VARIANT_NAMES}, type=str)
+Dataset = Enum("Dataset", {n: n for n in DATASET_NAMES}, type=str)
+
+
+def fail(message: str, code: int = 2) -> "typer.Exit":
+    """Print ``error: message`` on stderr and return the Exit to raise."""
+    sys.stderr.write("error: %s\n" % message)
+    sys.stderr.flush()
+    return typer.Exit(code)
+
+
+def command(app: typer.Typer, name: str = None, **kwargs: Any) -> Callable:
+    """Register ``fn`` on ``app`` so that a MeterEdgeError ends in one line and exit code 2."""
+
+    def deco(fn: Callable) -> Callable:
+        @functools.wraps(fn)
+        def wrapper(*args, **kw):
+            try:
+                return fn(*args, **kw)
+            except MeterEdgeError as exc:
+                raise fail(str(exc), exc.exit_code) from None
+            except KeyboardInterrupt:
+                raise fail("interrupted", 130) from None
+
+        app.command(name, **kwargs)(wrapper)
+        return fn
+
+    return deco
+
+
+def print_json(obj: Any) -> None:
+    sys.stdout.write(json.dumps(obj, indent=2, sort_keys=False, default=_default) + "\n")
+
+
+def _default(o: Any) -> Any:
+    if isinstance(o, Enum):
+        return o.value
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if hasattr(o, "__fspath__"):
+        return str(o)
+    raise TypeError("not JSON serializable: %r" % type(o))
+
+
+def enum_value(v: Any) -> Any:
+    return v.value if isinstance(v, Enum) else v

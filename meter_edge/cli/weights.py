@@ -1,0 +1,75 @@
+"""`meter-edge weights list|fetch|verify`: the authors' official checkpoints."""
+from pathlib import Path
+
+import typer
+
+from .. import weights as w
+from . import _common as c
+
+HELP = """The six official METER checkpoints (authors' repository, MIT licence).
+
+Cache: $METER_EDGE_HOME/weights (default ~/.cache/meter-edge/weights).
+Mirror: set METER_EDGE_WEIGHTS_URL to a base URL (http://, https:// or file://) that serves
+the files under their original names, e.g. for a firewalled site.
+"""
+
+
+def register(app: typer.Typer) -> None:
+    sub = typer.Typer(help=HELP, no_args_is_help=True, add_completion=False)
+    app.add_typer(sub, name="weights")
+
+    @c.command(sub, "list", help="List the official checkpoints and whether each is cached.\n\n"
+                                 "Example: meter-edge weights list --json")
+    def list_(as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+        rows = w.list_official()
+        if as_json:
+            c.print_json(rows)
+            return
+        typer.echo("%-10s %-8s %-8s %-7s %s" % ("name", "variant", "dataset", "cached", "url"))
+        for r in rows:
+            typer.echo("%-10s %-8s %-8s %-7s %s" % (r["name"], r["variant"], r["dataset"],
+                                                    "yes" if r["cached"] else "no", r["url"]))
+        typer.echo("cache: %s" % w.weights_dir())
+
+    @c.command(sub, "fetch", help="Download an official checkpoint into the cache and verify it.\n\n"
+                                  "Examples:\n\n  meter-edge weights fetch nyu-xxs\n\n"
+                                  "  METER_EDGE_WEIGHTS_URL=file:///mnt/mirror/ meter-edge weights fetch kitti-xxs")
+    def fetch(
+        name: str = typer.Argument(..., help="Official name, e.g. nyu-xxs (see `weights list`)."),
+        force: bool = typer.Option(False, "--force", help="Download again even if cached."),
+        as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    ) -> None:
+        ckpt = w.get_official(name)
+        if quiet or as_json:
+            path = w.fetch(ckpt.name, force=force)
+        else:
+            from rich.progress import BarColumn, DownloadColumn, Progress, TransferSpeedColumn
+
+            with Progress("[progress.description]{task.description}", BarColumn(), DownloadColumn(),
+                          TransferSpeedColumn(), transient=True) as bar:
+                task = bar.add_task(ckpt.name, total=None)
+                path = w.fetch(ckpt.name, force=force,
+                               progress=lambda done, total: bar.update(task, completed=done, total=total))
+        if as_json:
+            c.print_json({"name": ckpt.name, "path": str(path), "git_blob_sha1": ckpt.git_blob_sha1})
+        else:
+            typer.echo("%s -> %s (git blob SHA-1 verified)" % (ckpt.name, path))
+
+    @c.command(sub, "verify", help="Hash a checkpoint file and say which official checkpoint it is.\n\n"
+                                   "Exit code 1 when it matches none (or not --expect).\n\n"
+                                   "Example: meter-edge weights verify ~/Downloads/build_model_best_nyu_xxs")
+    def verify(
+        path: Path = typer.Argument(..., help="Checkpoint file."),
+        expect: str = typer.Option(None, "--expect", help="Official name the file must be."),
+        as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    ) -> None:
+        res = w.verify(path, expected=expect)
+        if as_json:
+            c.print_json({"path": res.path, "git_blob_sha1": res.git_blob_sha1, "sha256": res.sha256,
+                          "size_bytes": res.size_bytes, "official": res.official, "ok": res.ok})
+        elif res.ok:
+            typer.echo("%s: official checkpoint %s (git blob SHA-1 %s)" % (res.path, res.official, res.git_blob_sha1))
+        if not res.ok:
+            raise c.fail("%s matches %s (git blob SHA-1 %s): re-download it with `meter-edge weights fetch`"
+                         % (res.path, "not " + expect if expect else "no official checkpoint", res.git_blob_sha1), 1)

@@ -1,0 +1,224 @@
+"""The six official METER checkpoints: names, cache, download, verification. Torch-free.
+
+Cache: ``$METER_EDGE_HOME/weights`` (default ``~/.cache/meter-edge/weights``).
+Mirror: ``METER_EDGE_WEIGHTS_URL`` replaces the authors' base URL, so an air-gapped site can
+serve the files from its own web server (or ``file://`` path) under their original names.
+Files are verified by git blob SHA-1 (the hash GitHub itself stores; from checkpoints.json).
+"""
+import hashlib
+import os
+import tempfile
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Union
+
+from .errors import DownloadError, UsageError, WeightsNotFoundError
+
+AUTHORS_BASE_URL = "https://github.com/lorenzopapa5/METER/raw/main/models/"
+AUTHORS_REPO = "https://github.com/lorenzopapa5/METER (MIT licence), folder models/"
+
+
+@dataclass(frozen=True)
+class OfficialCheckpoint:
+    """One of the authors' released state dicts (source: ../shared/spec/checkpoints.json)."""
+
+    name: str          # "nyu-xxs"
+    variant: str
+    dataset: str
+    file: str          # file name in the authors' repository
+    git_blob_sha1: str
+
+    @property
+    def url(self) -> str:
+        return base_url() + self.file
+
+    @property
+    def cache_path(self) -> Path:
+        return weights_dir() / self.file
+
+
+def _ckpt(dataset: str, variant: str, sha1: str) -> OfficialCheckpoint:
+    return OfficialCheckpoint("%s-%s" % (dataset, variant), variant, dataset,
+                              "build_model_best_%s_%s" % (dataset, variant), sha1)
+
+
+OFFICIAL_CHECKPOINTS = {c.name: c for c in (
+    _ckpt("nyu", "s", "e27a35b55aaf6af4bc6fea637b73c01f46c3dd44"),
+    _ckpt("nyu", "xs", "3024c846eb304bfb3486963f15a959b8edc6efd5"),
+    _ckpt("nyu", "xxs", "97a1447e4a6b17574a168704499224c18215a517"),
+    _ckpt("kitti", "s", "1e403a02d39203f5233395d2a16a53891dc3cfd6"),
+    _ckpt("kitti", "xs", "32618a7b8c4cfad60b6a698fca2e1ecc5bc7e02f"),
+    _ckpt("kitti", "xxs", "84aa65101c3bfc1d3ca1be20903c7b01c668adfc"),
+)}  # type: Dict[str, OfficialCheckpoint]
+
+
+def home_dir() -> Path:
+    env = os.environ.get("METER_EDGE_HOME")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "meter-edge"
+
+
+def weights_dir() -> Path:
+    return home_dir() / "weights"
+
+
+def base_url() -> str:
+    url = os.environ.get("METER_EDGE_WEIGHTS_URL") or AUTHORS_BASE_URL
+    return url if url.endswith("/") else url + "/"
+
+
+def get_official(name: str) -> OfficialCheckpoint:
+    """Look up an official name like "nyu-xxs" (also "xxs-nyu", "nyu_xxs")."""
+    key = str(name).strip().lower().replace("_", "-")
+    if key not in OFFICIAL_CHECKPOINTS and "-" in key:
+        a, b = key.split("-", 1)
+        key = "%s-%s" % (b, a) if "%s-%s" % (b, a) in OFFICIAL_CHECKPOINTS else key
+    try:
+        return OFFICIAL_CHECKPOINTS[key]
+    except KeyError:
+        raise UsageError("unknown official checkpoint %r: choose one of %s (see `meter-edge weights list`)"
+                         % (name, ", ".join(OFFICIAL_CHECKPOINTS))) from None
+
+
+def is_official_name(text: str) -> bool:
+    try:
+        get_official(text)
+    except UsageError:
+        return False
+    return True
+
+
+def official_for(variant: str, dataset: str) -> OfficialCheckpoint:
+    return get_official("%s-%s" % (dataset, variant))
+
+
+def git_blob_sha1(path: Union[str, Path]) -> str:
+    """SHA-1 of ``b"blob <size>\\0" + content``, as git (and GitHub) name a file."""
+    p = Path(path)
+    h = hashlib.sha1(b"blob %d\0" % p.stat().st_size)
+    with open(p, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def sha256_file(path: Union[str, Path]) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def identify(path: Union[str, Path]) -> Optional[OfficialCheckpoint]:
+    """The official checkpoint whose git blob SHA-1 this file has, or None."""
+    sha = git_blob_sha1(path)
+    return next((c for c in OFFICIAL_CHECKPOINTS.values() if c.git_blob_sha1 == sha), None)
+
+
+def is_cached(ckpt: OfficialCheckpoint) -> bool:
+    return ckpt.cache_path.is_file()
+
+
+def fetch_hint(ckpt: OfficialCheckpoint) -> str:
+    return ("run `meter-edge weights fetch %s`, or put the file %s (from %s) at %s; "
+            "a firewalled site can set METER_EDGE_WEIGHTS_URL to a mirror"
+            % (ckpt.name, ckpt.file, AUTHORS_REPO, ckpt.cache_path))
+
+
+def resolve(name: str) -> Path:
+    """Path of a cached official checkpoint; raise WeightsNotFoundError saying how to get it."""
+    ckpt = get_official(name)
+    if not is_cached(ckpt):
+        raise WeightsNotFoundError("official checkpoint %s is not cached: %s" % (ckpt.name, fetch_hint(ckpt)))
+    return ckpt.cache_path
+
+
+ProgressCallback = Callable[[int, Optional[int]], None]  # (bytes so far, total or None)
+
+
+def fetch(name: str, *, force: bool = False, progress: Optional[ProgressCallback] = None,
+          timeout: float = 60.0) -> Path:
+    """Download an official checkpoint into the cache and verify its git blob SHA-1.
+
+    The download goes to a temporary file in the cache folder and is renamed only once the
+    checksum matches, so an interrupted or corrupt download never leaves a file that looks
+    valid. Raises DownloadError (offline, HTTP error, wrong checksum).
+    """
+    ckpt = get_official(name)
+    dest = ckpt.cache_path
+    if dest.is_file() and not force:
+        if git_blob_sha1(dest) == ckpt.git_blob_sha1:
+            return dest
+        dest.unlink()  # a stale or corrupt cache entry: fetch again
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DownloadError("cannot create the cache folder %s (%s): set METER_EDGE_HOME to a writable folder"
+                            % (dest.parent, exc.strerror)) from None
+    url = ckpt.url
+    fd, tmp = tempfile.mkstemp(prefix=".%s." % ckpt.file, suffix=".part", dir=str(dest.parent))
+    try:
+        try:
+            with urllib.request.urlopen(url, timeout=timeout) as resp, os.fdopen(fd, "wb") as out:
+                total = resp.headers.get("Content-Length")
+                total = int(total) if total and total.isdigit() else None
+                done = 0
+                while True:
+                    chunk = resp.read(1 << 16)
+                    if not chunk:
+                        break
+                    out.write(chunk)
+                    done += len(chunk)
+                    if progress:
+                        progress(done, total)
+        except urllib.error.HTTPError as exc:
+            raise DownloadError("download of %s failed: HTTP %d from %s; check METER_EDGE_WEIGHTS_URL or %s"
+                                % (ckpt.name, exc.code, url, fetch_hint(ckpt))) from None
+        except (urllib.error.URLError, OSError, ValueError) as exc:
+            reason = getattr(exc, "reason", exc)
+            raise DownloadError("cannot download %s from %s (%s): you may be offline; %s"
+                                % (ckpt.name, url, reason, fetch_hint(ckpt))) from None
+        got = git_blob_sha1(tmp)
+        if got != ckpt.git_blob_sha1:
+            raise DownloadError("download of %s from %s has the wrong checksum (git blob SHA-1 %s, expected %s): "
+                                "the mirror serves another file; nothing was saved"
+                                % (ckpt.name, url, got, ckpt.git_blob_sha1))
+        os.replace(tmp, dest)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return dest
+
+
+@dataclass(frozen=True)
+class VerifyResult:
+    path: str
+    git_blob_sha1: str
+    sha256: str
+    size_bytes: int
+    official: Optional[str]   # official name when the hash matches one
+
+    @property
+    def ok(self) -> bool:
+        return self.official is not None
+
+
+def verify(path: Union[str, Path], expected: Optional[str] = None) -> VerifyResult:
+    """Hash a checkpoint file and match it against the official ones (or against ``expected``)."""
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError("%s is not a file: give the path of a checkpoint" % p)
+    sha1 = git_blob_sha1(p)
+    match = next((c.name for c in OFFICIAL_CHECKPOINTS.values() if c.git_blob_sha1 == sha1), None)
+    if expected is not None:
+        want = get_official(expected)
+        match = want.name if sha1 == want.git_blob_sha1 else None
+    return VerifyResult(str(p), sha1, sha256_file(p), p.stat().st_size, match)
+
+
+def list_official() -> List[dict]:
+    return [{"name": c.name, "variant": c.variant, "dataset": c.dataset, "url": c.url,
+             "git_blob_sha1": c.git_blob_sha1, "cached": is_cached(c), "path": str(c.cache_path)}
+            for c in OFFICIAL_CHECKPOINTS.values()]
