@@ -1,0 +1,132 @@
+"""Inference backends as small runner objects (Polygraphy's idea, simplified). Torch-free.
+
+A runner has ``input_name``, ``input_shape``, ``output_names``, ``providers`` and
+``infer(feed) -> {name: array}``; it does not time itself (timing belongs to the benchmark).
+``BACKENDS`` maps a backend name to a factory that imports its heavy dependency inside, so a
+missing backend is an error with an install hint, never an ImportError at import time.
+"""
+import os
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Sequence, Union
+
+import numpy as np
+
+from ..cards import CARD_METADATA_KEY, ModelCard
+from ..deps import require
+from ..errors import BackendUnavailableError, InputError, ModelCardError, UsageError
+
+# Preference order when the user does not choose (issue: TensorRT, CUDA, CPU).
+PROVIDER_PREFERENCE = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
+PROVIDER_ALIASES = {"tensorrt": "TensorrtExecutionProvider", "trt": "TensorrtExecutionProvider",
+                    "cuda": "CUDAExecutionProvider", "cpu": "CPUExecutionProvider"}
+
+
+def available_providers() -> List[str]:
+    ort = require("onnxruntime", "running an ONNX model")
+    return list(ort.get_available_providers())
+
+
+def choose_providers(requested: Optional[Sequence[str]] = None) -> List[str]:
+    """Providers to use: ``requested`` (aliases cpu/cuda/tensorrt allowed, each must be available),
+    else every available one in PROVIDER_PREFERENCE order. CPU is always last as a fallback."""
+    available = available_providers()
+    if requested:
+        chosen = []
+        for name in requested:
+            full = PROVIDER_ALIASES.get(str(name).lower(), str(name))
+            if full not in available:
+                raise BackendUnavailableError(
+                    "onnxruntime provider %s is not available here (available: %s); on a Jetson install the "
+                    "onnxruntime-gpu wheel for JetPack (see Dockerfile.jetson)" % (full, ", ".join(available)))
+            chosen.append(full)
+    else:
+        chosen = [p for p in PROVIDER_PREFERENCE if p in available]
+    if "CPUExecutionProvider" not in chosen and "CPUExecutionProvider" in available:
+        chosen.append("CPUExecutionProvider")
+    return chosen
+
+
+class OnnxRuntimeRunner:
+    """An onnxruntime InferenceSession behind the runner interface.
+
+    threads: intra-op threads (None: onnxruntime's default, one per physical core).
+    provider_options: per-provider option dicts, e.g. TensorRT engine cache settings.
+    """
+
+    name = "onnxruntime"
+
+    def __init__(self, model_path: Union[str, Path], *, providers: Optional[Sequence[str]] = None,
+                 threads: Optional[int] = None,
+                 provider_options: Optional[Dict[str, Dict[str, Any]]] = None) -> None:
+        ort = require("onnxruntime", "running an ONNX model")
+        path = Path(model_path)
+        if not path.is_file():
+            raise InputError("model %s does not exist: export one with `meter-edge export`" % path)
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if threads is not None:
+            if threads < 1:
+                raise UsageError("threads must be at least 1, got %d" % threads)
+            opts.intra_op_num_threads = int(threads)
+            opts.inter_op_num_threads = 1
+        chosen = choose_providers(providers)
+        provider_options = provider_options or {}
+        plist = [(p, provider_options[p]) if p in provider_options else p for p in chosen]
+        try:
+            self.session = ort.InferenceSession(str(path), sess_options=opts, providers=plist)
+        except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph/... types
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise InputError("%s is not a model onnxruntime can load (%s)" % (path, first[:200])) from None
+        self.path = path
+        self.threads = threads
+        inp = self.session.get_inputs()[0]
+        self.input_name = inp.name
+        self.input_shape = list(inp.shape)
+        self.input_type = inp.type
+        self.output_names = [o.name for o in self.session.get_outputs()]
+        self.providers = list(self.session.get_providers())
+
+    def metadata(self) -> Dict[str, str]:
+        return dict(self.session.get_modelmeta().custom_metadata_map)
+
+    def infer(self, feed: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+        outs = self.session.run(self.output_names, feed)
+        return dict(zip(self.output_names, outs))
+
+
+def _onnxruntime_factory(model_path, **kw):
+    return OnnxRuntimeRunner(model_path, **kw)
+
+
+def _tensorrt_factory(model_path, **kw):
+    from .tensorrt import TensorRTRunner  # imports tensorrt inside; BackendUnavailableError if absent
+
+    return TensorRTRunner(model_path, **kw)
+
+
+BACKENDS = {
+    "onnxruntime": _onnxruntime_factory,
+    "tensorrt": _tensorrt_factory,
+}  # type: Dict[str, Callable[..., Any]]
+
+
+def create_runner(backend: str, model_path: Union[str, Path], **kwargs: Any):
+    """A runner for ``model_path`` on ``backend`` (a key of BACKENDS)."""
+    try:
+        factory = BACKENDS[backend]
+    except KeyError:
+        raise UsageError("unknown backend %r: choose one of %s" % (backend, ", ".join(BACKENDS))) from None
+    return factory(model_path, **kwargs)
+
+
+def read_card(runner_or_metadata: Any, source: str = "model") -> Optional[ModelCard]:
+    """The model card embedded in an ONNX file's metadata, or None when it has none."""
+    meta = runner_or_metadata if isinstance(runner_or_metadata, dict) else runner_or_metadata.metadata()
+    text = meta.get(CARD_METADATA_KEY)
+    if text is None:
+        return None
+    return ModelCard.from_json(text, "model card in %s" % source)
+
+
+def default_threads() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
