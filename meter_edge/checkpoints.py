@@ -5,7 +5,6 @@ Accepts the authors' plain state dicts and, for convenience, dicts that wrap one
 "state_dict" or "model" (meter-edge's training resume files).
 """
 import pickle
-import zipfile
 from pathlib import Path
 from typing import Dict, Optional, Union
 
@@ -32,7 +31,7 @@ def load_checkpoint(path: Union[str, Path]) -> Dict[str, torch.Tensor]:
             raise CheckpointError("refusing %s: it is a pickle that would execute code (weights_only load "
                                   "failed); only plain state dicts are accepted" % p) from None
         raise CheckpointError("%s is not a PyTorch checkpoint (%s)" % (p, msg)) from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
+    except Exception as exc:  # torch raises RuntimeError, EOFError, KeyError, BadZipFile... on bad files
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         if "weights_only" in str(exc):
             raise CheckpointError("refusing %s: it is a pickle that would execute code; only plain state "

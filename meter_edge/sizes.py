@@ -26,6 +26,11 @@ def nearest_valid_sides(n: int) -> List[int]:
     return [m for m in (below, above) if m is not None and m != n] or [n]
 
 
+def closest_valid_side(n: int) -> int:
+    """``n`` itself when valid, else the nearest valid side (the smaller one on a tie)."""
+    return n if is_valid_side(n) else min(nearest_valid_sides(n), key=lambda m: (abs(m - n), m))
+
+
 def output_size(input_size: Sequence[int]) -> Tuple[int, int]:
     """Depth map size (h, w) for an input (H, W): 2 * ceil(side / 8)."""
     h, w = check_input_size(input_size)
@@ -41,11 +46,9 @@ def check_input_size(input_size: Sequence[int]) -> Tuple[int, int]:
             near = " or ".join(str(m) for m in nearest_valid_sides(n))
             bad.append("%s %d (nearest valid: %s)" % (side, n, near))
     if bad:
-        hs = nearest_valid_sides(h) if not is_valid_side(h) else [h]
-        ws = nearest_valid_sides(w) if not is_valid_side(w) else [w]
         raise InputSizeError(
             "input size %dx%d does not fit METER's 2x2 patches at 1/8, 1/16 and 1/32: %s; "
-            "try --input-size %dx%d" % (h, w, "; ".join(bad), hs[-1], ws[-1]))
+            "try --input-size %dx%d" % (h, w, "; ".join(bad), closest_valid_side(h), closest_valid_side(w)))
     return h, w
 
 

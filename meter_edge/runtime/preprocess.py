@@ -69,8 +69,9 @@ def normalize(x: np.ndarray, how: str) -> np.ndarray:
     if how == "unit":
         return x
     if how == "standardize":
-        mean = x.mean(axis=(0, 1), dtype=np.float64).astype(np.float32)
-        std = x.std(axis=(0, 1), dtype=np.float64).astype(np.float32)
+        # float32 statistics, as the reference recipe computes them (numpy on a float32 image)
+        mean = x.mean(axis=(0, 1))
+        std = x.std(axis=(0, 1))
         return (x - mean) / np.maximum(std, np.float32(1e-6))
     if how == "imagenet":
         return (x - IMAGENET_MEAN) / IMAGENET_STD

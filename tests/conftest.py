@@ -1,0 +1,51 @@
+"""Shared fixtures. Tests read the real checkpoints and images from ../shared (never copied)."""
+import functools
+import http.server
+import threading
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+WEIGHTS = SHARED / "weights"
+DATA = SHARED / "data"
+NYU_XXS = WEIGHTS / "build_model_best_nyu_xxs"
+KITTI_XXS = WEIGHTS / "build_model_best_kitti_xxs"
+
+
+@pytest.fixture(autouse=True)
+def _isolated_home(tmp_path_factory, monkeypatch):
+    """Every test gets its own empty METER_EDGE_HOME and no mirror URL, so nothing touches ~/.cache."""
+    home = tmp_path_factory.mktemp("meter_home")
+    monkeypatch.setenv("METER_EDGE_HOME", str(home))
+    monkeypatch.delenv("METER_EDGE_WEIGHTS_URL", raising=False)
+    return home
+
+
+@pytest.fixture
+def meter_home(_isolated_home):
+    return _isolated_home
+
+
+def serve_directory(directory: Path):
+    """Start a real HTTP server on 127.0.0.1 serving ``directory``; returns (base_url, server)."""
+    handler = functools.partial(_QuietHandler, directory=str(directory))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    return "http://127.0.0.1:%d/" % server.server_address[1], server
+
+
+class _QuietHandler(http.server.SimpleHTTPRequestHandler):
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture(scope="session")
+def weights_mirror():
+    """../shared/weights served as a local mirror over real HTTP on 127.0.0.1."""
+    url, server = serve_directory(WEIGHTS)
+    yield url
+    server.shutdown()
+    server.server_close()

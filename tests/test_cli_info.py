@@ -1,0 +1,48 @@
+import json
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from meter_edge.cli import app
+
+runner = CliRunner()
+
+
+def test_info_json_keys_and_values():
+    r = runner.invoke(app, ["info", "--variant", "xxs", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["variant"] == "xxs" and d["input_size"] == [192, 256] and d["output_size"] == [48, 64]
+    assert d["params"] == 713_464
+    assert d["macs_paper_g"] == pytest.approx(0.186, rel=2e-3)
+    assert d["macs_g"] > d["macs_conv_linear_g"] == pytest.approx(0.213, abs=1e-3)
+
+
+def test_info_kitti_and_layers():
+    r = runner.invoke(app, ["info", "--variant", "s", "--dataset", "kitti", "--layers", "--json"])
+    d = json.loads(r.stdout)
+    assert d["output_size"] == [48, 160] and d["macs_paper_g"] == pytest.approx(2.432, rel=2e-3)
+    assert sum(row["macs_paper"] for row in d["layers"]) / 1e9 == pytest.approx(d["macs_paper_g"], abs=1e-4)
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, "-m", "meter_edge", *args], capture_output=True, text=True)
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["info", "--variant", "xl"], "xl"),
+    (["info", "--variant", "xxs", "--input-size", "200x250"], "nearest valid"),
+    (["info", "--variant", "xxs", "--input-size", "big"], "is not HxW"),
+])
+def test_bad_input_is_one_line_without_traceback(args, msg):
+    r = _run(*args)
+    assert r.returncode != 0
+    assert msg in r.stderr and "Traceback" not in r.stderr
+
+
+def test_human_output_and_version():
+    r = _run("info", "--variant", "xxs")
+    assert r.returncode == 0 and "713,464" in r.stdout and "0.186 G" in r.stdout
+    assert _run("--version").stdout.startswith("meter-edge ")

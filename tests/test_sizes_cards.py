@@ -1,0 +1,64 @@
+import json
+
+import pytest
+
+from meter_edge.cards import CARD_METADATA_KEY, DATASETS, ModelCard, official_card
+from meter_edge.errors import InputSizeError, ModelCardError, UsageError
+from meter_edge.sizes import is_valid_side, nearest_valid_sides, output_size, parse_input_size
+
+
+def test_valid_sides_are_those_whose_eighth_is_a_multiple_of_eight():
+    valid = [n for n in range(1, 200) if is_valid_side(n)]
+    assert valid == list(range(57, 65)) + list(range(121, 129)) + list(range(185, 193))
+    assert nearest_valid_sides(100) == [64, 121]
+    assert output_size((192, 636)) == (48, 160)
+
+
+@pytest.mark.parametrize("text,msg", [
+    ("192", "is not HxW"), ("axb", "is not HxW"), ("0x256", "must be positive"), ("-64x64", "must be positive"),
+])
+def test_malformed_sizes(text, msg):
+    with pytest.raises(UsageError, match=msg):
+        parse_input_size(text)
+
+
+def test_impossible_size_suggests_a_valid_one():
+    with pytest.raises(InputSizeError, match="try --input-size 192x256"):
+        parse_input_size("200x260")
+    assert parse_input_size("192X256") == (192, 256)
+
+
+def test_official_cards_carry_the_checkpoints_preprocessing():
+    nyu, kitti = official_card("xxs", "nyu"), official_card("xxs", "kitti")
+    assert (nyu.input_size, nyu.normalization, nyu.output_unit, nyu.depth_cap_m) == ((192, 256), "standardize", "cm", 10.0)
+    assert (kitti.input_size, kitti.normalization, kitti.output_unit, kitti.depth_cap_m) == ((192, 636), "unit", "dm", 80.0)
+    assert nyu.interpolation == kitti.interpolation == "area"
+    assert nyu.metres_per_unit == 0.01 and kitti.depth_cap_units == pytest.approx(800)
+
+
+def test_card_json_round_trip_and_overrides():
+    card = official_card("s", "kitti").with_overrides(opset=13, precision="fp16", depth_cap_m=50.0)
+    again = ModelCard.from_json(card.to_json())
+    assert again == card and again.depth_cap_m == 50.0
+    assert json.loads(card.to_json())["input_size"] == [192, 636]
+    assert CARD_METADATA_KEY == "meter_edge.card"
+
+
+@pytest.mark.parametrize("field,value", [("output_unit", "furlong"), ("normalization", "zscore"),
+                                         ("precision", "int4"), ("depth_cap_m", -1.0)])
+def test_invalid_card_fields_are_refused(field, value):
+    with pytest.raises(ModelCardError, match=field):
+        official_card("xxs", "nyu").with_overrides(**{field: value})
+
+
+def test_malformed_card_json():
+    with pytest.raises(ModelCardError, match="not valid JSON"):
+        ModelCard.from_json("{oops")
+    with pytest.raises(ModelCardError, match="unknown field"):
+        ModelCard.from_json(json.dumps(dict(official_card("xxs", "nyu").to_dict(), colour="red")))
+
+
+def test_unknown_dataset():
+    with pytest.raises(UsageError, match="unknown dataset 'sun': choose one of nyu, kitti"):
+        official_card("xxs", "sun")
+    assert set(DATASETS) == {"nyu", "kitti"}

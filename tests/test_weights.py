@@ -1,0 +1,110 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from conftest import NYU_XXS, SHARED, serve_directory
+from meter_edge import weights as w
+from meter_edge.errors import DownloadError, UsageError, WeightsNotFoundError
+
+SPEC = json.loads((SHARED / "spec" / "checkpoints.json").read_text())["checkpoints"]
+
+
+def test_registry_matches_the_spec():
+    assert len(w.OFFICIAL_CHECKPOINTS) == 6
+    for key, entry in SPEC.items():
+        ck = w.get_official(key)
+        assert (ck.variant, ck.dataset, ck.file, ck.git_blob_sha1) == (
+            entry["variant"], entry["dataset"], entry["file"], entry["git_blob_sha1"])
+        assert w.AUTHORS_BASE_URL + ck.file == entry["url"]
+
+
+def test_git_blob_sha1_of_the_shared_files():
+    assert w.git_blob_sha1(NYU_XXS) == SPEC["nyu_xxs"]["git_blob_sha1"]
+    assert w.sha256_file(NYU_XXS) == SPEC["nyu_xxs"]["sha256"]
+    assert w.identify(NYU_XXS).name == "nyu-xxs"
+
+
+def test_names_resolve_in_either_order():
+    assert w.get_official("xxs-nyu").name == "nyu-xxs" == w.get_official("NYU_XXS").name
+    with pytest.raises(UsageError, match="unknown official checkpoint 'nyu-xl'"):
+        w.get_official("nyu-xl")
+
+
+def test_uncached_says_how_to_fetch(meter_home):
+    with pytest.raises(WeightsNotFoundError, match="meter-edge weights fetch nyu-xxs"):
+        w.resolve("nyu-xxs")
+
+
+def test_fetch_from_a_local_http_mirror(meter_home, weights_mirror, monkeypatch):
+    monkeypatch.setenv("METER_EDGE_WEIGHTS_URL", weights_mirror)
+    seen = []
+    path = w.fetch("kitti-xxs", progress=lambda done, total: seen.append((done, total)))
+    assert path == meter_home / "weights" / "build_model_best_kitti_xxs"
+    assert w.git_blob_sha1(path) == SPEC["kitti_xxs"]["git_blob_sha1"]
+    assert seen[-1] == (SPEC["kitti_xxs"]["size_bytes"], SPEC["kitti_xxs"]["size_bytes"])
+    assert w.resolve("kitti-xxs") == path
+    assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temp file left
+
+
+def test_wrong_checksum_leaves_nothing(meter_home, tmp_path, monkeypatch):
+    mirror = tmp_path / "mirror"
+    mirror.mkdir()
+    (mirror / "build_model_best_nyu_xxs").write_bytes(NYU_XXS.read_bytes()[:-10] + b"0123456789")
+    url, server = serve_directory(mirror)
+    try:
+        monkeypatch.setenv("METER_EDGE_WEIGHTS_URL", url)
+        with pytest.raises(DownloadError, match="wrong checksum"):
+            w.fetch("nyu-xxs")
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert list((meter_home / "weights").iterdir()) == []
+
+
+def test_missing_file_on_mirror_is_an_http_error(meter_home, weights_mirror, monkeypatch):
+    monkeypatch.setenv("METER_EDGE_WEIGHTS_URL", weights_mirror)
+    with pytest.raises(DownloadError, match="HTTP 404"):
+        w.fetch("nyu-s")  # ../shared has only the XXS files
+    assert list((meter_home / "weights").iterdir()) == []
+
+
+def test_offline_fetch_says_so(meter_home, monkeypatch):
+    monkeypatch.setenv("METER_EDGE_WEIGHTS_URL", "http://127.0.0.1:9/")  # discard port: refused
+    with pytest.raises(DownloadError, match="you may be offline"):
+        w.fetch("nyu-xxs", timeout=5)
+
+
+def test_file_url_mirror_for_air_gapped_sites(meter_home, monkeypatch):
+    monkeypatch.setenv("METER_EDGE_WEIGHTS_URL", (SHARED / "weights").as_uri())
+    assert w.git_blob_sha1(w.fetch("nyu-xxs")) == SPEC["nyu_xxs"]["git_blob_sha1"]
+
+
+def test_create_model_resolves_official_names_through_the_cache(meter_home, weights_mirror, monkeypatch):
+    from meter_edge import create_model
+
+    with pytest.raises(WeightsNotFoundError, match="not cached"):
+        create_model("xxs", weights="nyu-xxs")
+    monkeypatch.setenv("METER_EDGE_WEIGHTS_URL", weights_mirror)
+    w.fetch("nyu-xxs")
+    model = create_model("xxs", weights="nyu-xxs")
+    assert float(model.decoder.conv2d_out.weight.detach().abs().sum()) > 0
+
+
+def test_cli_fetch_list_verify_in_a_subprocess(meter_home, weights_mirror, tmp_path):
+    env = {"METER_EDGE_HOME": str(meter_home), "METER_EDGE_WEIGHTS_URL": weights_mirror, "PATH": "/usr/bin:/bin"}
+    run = lambda *a: subprocess.run([sys.executable, "-m", "meter_edge", *a], capture_output=True, text=True, env=env)
+    r = run("weights", "fetch", "nyu-xxs", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["git_blob_sha1"] == SPEC["nyu_xxs"]["git_blob_sha1"]
+    rows = {row["name"]: row for row in json.loads(run("weights", "list", "--json").stdout)}
+    assert rows["nyu-xxs"]["cached"] and not rows["kitti-xxs"]["cached"]
+    r = run("weights", "verify", str(NYU_XXS), "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["official"] == "nyu-xxs"
+    bad = tmp_path / "bad"
+    bad.write_bytes(b"x" * 10)
+    r = run("weights", "verify", str(bad))
+    assert r.returncode == 1 and r.stderr.startswith("error: ") and "Traceback" not in r.stderr
+    r = run("weights", "fetch", "nyu-xl")
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "unknown official checkpoint" in r.stderr
