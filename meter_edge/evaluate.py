@@ -1,0 +1,260 @@
+"""Evaluate a METER model on an RGB-D dataset with the paper's metrics. Python 3.8.
+
+Torch-free at import and whenever the model is an ONNX file (the device runtime path); the
+torch model (``--variant --weights``) is imported only when asked for.
+
+Protocol (see :mod:`meter_edge.metrics`): each prediction is made at the network's input size
+from the full image with the model card's preprocessing, brought back to metres at the ground
+truth's resolution (bilinear) and clamped to [min, cap]; valid pixels have ground truth in
+(min, cap] inside the crop; optional per-image median scaling; the mean is over images.
+"""
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Sequence, Union
+
+import numpy as np
+
+from .cards import ModelCard, official_card
+from .datasets import DepthDataset, get_format, open_dataset
+from .errors import OutputError, UsageError
+from .metrics import DEFAULT_CAP_M, METRIC_NAMES, crop_mask, image_metrics, mean_metrics
+from .paper import PAPER_TEST_SETS, paper_accuracy
+from .runtime.postprocess import postprocess
+from .runtime.preprocess import preprocess
+
+ProgressFn = Callable[[int, int], None]  # (images done, total)
+
+
+class OnnxPredictor:
+    """An exported .onnx through the torch-free runtime (DepthEstimator): rgb uint8 -> metres."""
+
+    def __init__(self, model_path: Union[str, Path], providers: Optional[Sequence[str]] = None,
+                 threads: Optional[int] = None):
+        from .runtime.estimator import DepthEstimator
+
+        self.estimator = DepthEstimator(model_path, providers=providers, threads=threads)
+        self.card = self.estimator.card  # type: ModelCard
+        self.source = str(model_path)
+
+    def __call__(self, rgb: np.ndarray) -> np.ndarray:
+        return self.estimator.predict(rgb).depth_m
+
+
+class TorchPredictor:
+    """A METER torch module with the card's pre- and post-processing: rgb uint8 -> metres (H, W).
+
+    ``model`` is an nn.Module (used as is, switched to eval mode per call and restored) or built
+    from ``variant`` + ``weights`` with :func:`meter_edge.model.create_model`.
+    """
+
+    def __init__(self, card: ModelCard, model: Any = None, variant: Optional[str] = None,
+                 weights: Optional[Union[str, Path]] = None, device: str = "cpu"):
+        import torch
+
+        from .model import create_model
+
+        if model is None:
+            model = create_model(variant or card.variant, weights=weights)
+        self.torch = torch
+        self.model = model
+        self.card = card
+        self.device = torch.device(device)
+        self.source = str(weights) if weights is not None else "torch module"
+
+    def __call__(self, rgb: np.ndarray) -> np.ndarray:
+        torch = self.torch
+        x = torch.from_numpy(preprocess(rgb, self.card)).to(self.device)
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            with torch.no_grad():
+                raw = self.model(x).float().cpu().numpy()
+        finally:
+            self.model.train(was_training)
+        return postprocess(raw, self.card, rgb.shape[:2])
+
+
+@dataclass
+class EvalReport:
+    """Result of one evaluation: per-image rows, the mean, the protocol and the paper's row.
+
+    per_image: {"name", "skipped", metric...}; mean: metric -> mean over evaluated images;
+    paper: the paper's rmse_m/rel/delta1 for the model's variant and card dataset (or None).
+    """
+
+    per_image: List[Dict[str, Any]]
+    mean: Dict[str, float]
+    protocol: Dict[str, Any]
+    model: Dict[str, Any]
+    paper: Optional[Dict[str, float]] = None
+    paper_test_set: Optional[str] = None
+    evaluated: int = 0
+    skipped: int = 0
+    extra: Dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {"mean": self.mean, "evaluated": self.evaluated, "skipped": self.skipped,
+                "protocol": self.protocol, "model": self.model, "paper": self.paper,
+                "paper_test_set": self.paper_test_set, "per_image": self.per_image}
+
+
+def _resize_to(pred: np.ndarray, shape_hw) -> np.ndarray:
+    from .runtime.preprocess import cv2
+
+    if pred.shape == tuple(shape_hw):
+        return pred
+    return cv2.resize(pred.astype(np.float32), (int(shape_hw[1]), int(shape_hw[0])), interpolation=cv2.INTER_LINEAR)
+
+
+def evaluate(dataset: DepthDataset, predictor: Callable[[np.ndarray], np.ndarray], *, cap_m: float,
+             min_m: float = 1e-3, crop: Optional[str] = None, median_scaling: bool = False,
+             limit: Optional[int] = None, progress: Optional[ProgressFn] = None) -> EvalReport:
+    """Run ``predictor`` (rgb uint8 (H, W, 3) -> depth metres) on each sample and score it.
+
+    Images without a valid ground-truth pixel are listed as skipped. Raises DataError from the
+    reader, UsageError when nothing could be evaluated or for a bad crop/cap.
+    """
+    if not cap_m > min_m >= 0:
+        raise UsageError("evaluation needs cap > min >= 0 (metres), got cap %r, min %r" % (cap_m, min_m))
+    crop_mask((1, 1), crop)  # validates the crop name before any work
+    n = len(dataset) if limit is None else min(len(dataset), int(limit))
+    if n <= 0:
+        raise UsageError("nothing to evaluate: --limit must be at least 1")
+    rows = []  # type: List[Dict[str, Any]]
+    scored = []  # type: List[Optional[Dict[str, float]]]
+    for i in range(n):
+        sample = dataset[i]
+        pred = _resize_to(np.asarray(predictor(sample.rgb), dtype=np.float32), sample.depth_m.shape)
+        m = image_metrics(pred, sample.depth_m, cap_m=cap_m, min_m=min_m, crop=crop, median_scaling=median_scaling)
+        scored.append(m)
+        row = {"name": sample.name, "skipped": m is None}  # type: Dict[str, Any]
+        if m is not None:
+            row.update(m)
+            row["valid_pixels"] = int(m["valid_pixels"])
+        rows.append(row)
+        if progress is not None:
+            progress(i + 1, n)
+    mean = mean_metrics(scored)
+    skipped = sum(1 for m in scored if m is None)
+    protocol = {"cap_m": float(cap_m), "min_m": float(min_m), "crop": crop or "none",
+                "median_scaling": bool(median_scaling), "images": n,
+                "averaging": "per-image metrics, mean over images",
+                "prediction": "full image resized (card interpolation) to the network input; output bilinear "
+                              "to ground-truth size, clamped to [min, cap]"}
+    return EvalReport(rows, mean, protocol, {}, evaluated=n - skipped, skipped=skipped)
+
+
+def _card_for_torch(variant: Optional[str], weights: Union[str, Path], dataset: Optional[str],
+                    fallback_dataset: str) -> ModelCard:
+    """The official card that fits ``weights``: its dataset comes from the official checkpoint
+    the weights are (by name or hash), else from ``dataset``, else the format's default."""
+    from . import weights as official
+
+    ck = None
+    if official.is_official_name(str(weights)) and not Path(str(weights)).exists():
+        ck = official.get_official(str(weights))
+    elif Path(str(weights)).is_file():
+        ck = official.identify(Path(str(weights)))
+    if ck is not None:
+        if dataset is not None and dataset != ck.dataset:
+            raise UsageError("%s is the official %s checkpoint: pass --dataset %s (or leave --dataset out)"
+                             % (weights, ck.name, ck.dataset))
+        if variant is not None and variant != ck.variant:
+            raise UsageError("%s is the official %s checkpoint: pass --variant %s" % (weights, ck.name, ck.variant))
+        card = official_card(ck.variant, ck.dataset)
+        return card.with_overrides(checkpoint=ck.name)
+    if variant is None:
+        raise UsageError("%s is not an official checkpoint: pass --variant (xxs, xs or s)" % weights)
+    return official_card(variant, dataset or fallback_dataset).with_overrides(checkpoint=str(weights))
+
+
+def evaluate_model(data: Union[str, Path], format: str, *, model: Optional[Union[str, Path]] = None,
+                   variant: Optional[str] = None, weights: Optional[Union[str, Path]] = None,
+                   dataset: Optional[str] = None, median_scaling: bool = False, crop: Optional[str] = None,
+                   cap_m: Optional[float] = None, min_m: Optional[float] = None, limit: Optional[int] = None,
+                   providers: Optional[Sequence[str]] = None, threads: Optional[int] = None,
+                   device: str = "cpu", dataset_options: Optional[Dict[str, Any]] = None,
+                   progress: Optional[ProgressFn] = None) -> EvalReport:
+    """Open ``data`` in ``format``, build the predictor, evaluate, attach the paper's row.
+
+    Exactly one of ``model`` (an exported .onnx, torch-free) or ``weights`` (+ ``variant`` for a
+    non-official checkpoint; torch) must be given. Defaults follow the card's dataset: cap 10 m
+    (NYU) / 80 m (KITTI); crop "garg" for KITTI-format data, none otherwise.
+    Raises UsageError, DataError, CheckpointError, ModelCardError, BackendUnavailableError.
+    """
+    if (model is None) == (weights is None):
+        raise UsageError("give either --model FILE.onnx or --variant V --weights CHECKPOINT (exactly one)")
+    fmt = get_format(format)
+    ds = open_dataset(data, fmt.name, **(dataset_options or {}))
+    if model is not None:
+        if variant is not None:
+            raise UsageError("--variant goes with --weights; an ONNX model's card already names its variant")
+        if not Path(str(model)).is_file():
+            raise UsageError("model %s does not exist: give the path of an exported .onnx" % model)
+        predictor = OnnxPredictor(model, providers=providers, threads=threads)  # type: Any
+    else:
+        card = _card_for_torch(variant, weights, dataset, ds.dataset)
+        predictor = TorchPredictor(card, variant=card.variant, weights=weights, device=device)
+    card = predictor.card
+    if cap_m is None:
+        cap_m = DEFAULT_CAP_M.get(card.dataset, card.depth_cap_m)
+    if min_m is None:
+        min_m = card.min_depth_m
+    if crop is None:
+        crop = "garg" if ds.dataset == "kitti" else "none"
+    report = evaluate(ds, predictor, cap_m=cap_m, min_m=min_m, crop=crop, median_scaling=median_scaling,
+                      limit=limit, progress=progress)
+    report.protocol.update({"data": str(data), "format": fmt.name})
+    report.model = {"source": predictor.source, "runtime": "onnxruntime" if model is not None else "torch",
+                    "variant": card.variant, "dataset": card.dataset, "checkpoint": card.checkpoint,
+                    "input_size": list(card.input_size), "normalization": card.normalization,
+                    "output_unit": card.output_unit}
+    report.paper = paper_accuracy(card.variant, card.dataset)
+    report.paper_test_set = PAPER_TEST_SETS.get(card.dataset)
+    return report
+
+
+def write_per_image(report: EvalReport, path: Union[str, Path], overwrite: bool = False) -> Path:
+    """Write the per-image rows to ``path`` (.csv, or .json with the whole report), atomically.
+
+    Raises OutputError when the file exists (without overwrite) or cannot be written.
+    """
+    p = Path(path)
+    if p.suffix.lower() not in (".csv", ".json"):
+        raise OutputError("per-image output %s must end in .csv or .json" % p)
+    if p.exists() and not overwrite:
+        raise OutputError("%s exists: choose another path or pass --overwrite" % p)
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise OutputError("folder %s does not exist: create it first" % parent)
+    if p.suffix.lower() == ".json":
+        text = json.dumps(report.to_dict(), indent=2) + "\n"
+    else:
+        cols = ["name", "skipped", "valid_pixels"] + list(METRIC_NAMES) + \
+            (["scale"] if report.protocol.get("median_scaling") else [])
+        lines = [",".join(cols)]
+        for r in report.per_image:
+            lines.append(",".join(_fmt_cell(r.get(c)) for c in cols))
+        text = "\n".join(lines) + "\n"
+    try:
+        fd, tmp = tempfile.mkstemp(prefix="." + p.name + ".", suffix=".tmp", dir=str(parent))
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, p)
+    except OSError as exc:
+        raise OutputError("cannot write %s (%s)" % (p, exc.strerror or exc)) from None
+    return p
+
+
+def _fmt_cell(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "1" if v else "0"
+    if isinstance(v, float):
+        return "%.6g" % v
+    s = str(v)
+    return '"%s"' % s.replace('"', '""') if ("," in s or '"' in s) else s

@@ -1,0 +1,302 @@
+"""Reading images and writing depth outputs, never half-written. Torch-free, Python 3.8.
+
+Readers refuse what they cannot read with an InputError that names the file (missing, a folder,
+zero bytes, truncated, not an image). Writers go through a temporary file in the destination
+folder and ``os.replace``, so an interrupted run leaves either the old file or the new one.
+
+Output formats:
+- ``.npy``: float32 metres, the full-precision depth;
+- 16-bit PNG: uint16 millimetres, 0 = invalid (non-finite, <= 0, or beyond 65.535 m, which a
+  uint16 in millimetres cannot hold: KITTI's far range lives only in the .npy);
+- colour PNG / JPEG: 8-bit RGB given, written as the file format wants;
+- PLY: see :mod:`meter_edge.runtime.pointcloud`.
+"""
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterator, Optional, Tuple, Union
+
+import numpy as np
+
+from ..errors import InputError, OutputError
+from .preprocess import cv2
+
+PathLike = Union[str, Path]
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".pnm", ".pbm", ".bmp", ".tif", ".tiff",
+                    ".webp")
+VIDEO_EXTENSIONS = (".avi", ".mp4", ".mkv", ".mov", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
+MAX_DEPTH_PNG_M = 65.535  # uint16 millimetres
+SAMPLE_IMAGE_NAME = "sample_room.png"
+
+
+def quiet_opencv() -> None:
+    """Silence OpenCV's own stderr logging: our errors are the one line a user reads."""
+    logging = getattr(getattr(cv2, "utils", None), "logging", None)
+    if logging is not None:
+        logging.setLogLevel(logging.LOG_LEVEL_SILENT)
+
+
+def is_image_path(path: PathLike) -> bool:
+    return Path(path).suffix.lower() in IMAGE_EXTENSIONS
+
+
+def is_video_path(path: PathLike) -> bool:
+    return Path(path).suffix.lower() in VIDEO_EXTENSIONS
+
+
+def sample_image_path() -> Path:
+    """The bundled synthetic room (meter_edge/data/sample_room.png, CC0; see data/README.md)."""
+    return Path(__file__).resolve().parents[1] / "data" / SAMPLE_IMAGE_NAME
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+
+
+def _truncation(data: bytes) -> Optional[str]:
+    """Why ``data`` looks cut short, or None. Checked before decoding because libpng prints its
+    own complaint on stderr and old libjpeg builds decode a truncated JPEG into grey rows."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        # The last chunk of a complete PNG is IEND: length 0, type, CRC (12 bytes).
+        if data[-12:-8] != b"\x00\x00\x00\x00" or data[-8:-4] != b"IEND":
+            return "a PNG without its IEND end chunk"
+    elif data[:2] == b"\xff\xd8":
+        # EOI (FF D9) ends a JPEG; some cameras append a few bytes of padding after it.
+        if b"\xff\xd9" not in data[-1024:]:
+            return "a JPEG without its end-of-image marker"
+    return None
+
+
+def read_image(path: PathLike) -> np.ndarray:
+    """Decode an image file: (H, W) grayscale, (H, W, 3) RGB or (H, W, 4) RGBA, uint8 or uint16.
+
+    16-bit PNG/PGM/TIFF keep their 16 bits. JPEG goes through OpenCV's colour reader, which
+    applies the EXIF orientation as cv2.imread (the official recipe) does.
+    Raises InputError naming the file when it is missing, a folder, empty, truncated or no image.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise InputError("%s does not exist: check the path" % p)
+    if p.is_dir():
+        raise InputError("%s is a folder, not an image file" % p)
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise InputError("%s cannot be read (%s): check its permissions" % (p, exc.strerror or exc)) from None
+    if not data:
+        raise InputError("%s is empty (0 bytes): re-copy or re-save the image" % p)
+    why = _truncation(data)
+    if why is not None:
+        raise InputError("%s is truncated (%s): re-copy or re-save the image" % (p, why))
+    quiet_opencv()
+    buf = np.frombuffer(data, np.uint8)
+    flag = cv2.IMREAD_COLOR if data[:2] == b"\xff\xd8" else cv2.IMREAD_UNCHANGED
+    try:
+        img = cv2.imdecode(buf, flag)
+    except cv2.error:
+        img = None
+    if img is None or img.size == 0:
+        raise InputError("%s is not an image OpenCV can decode (truncated, corrupt or not an image; "
+                         "use PNG, JPEG, PPM/PGM, BMP or TIFF)" % p)
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
+    if img.dtype not in (np.uint8, np.uint16):
+        img = _to_uint16(img)
+    return img
+
+
+def _to_uint16(img: np.ndarray) -> np.ndarray:
+    # float TIFF/EXR and 32-bit integer images: scale their own range to 16 bits, not clip.
+    a = img.astype(np.float64)
+    lo, hi = float(np.nanmin(a)), float(np.nanmax(a))
+    if hi <= lo:
+        return np.zeros(img.shape, np.uint16)
+    return np.round((a - lo) / (hi - lo) * 65535.0).astype(np.uint16)
+
+
+def read_depth_png(path: PathLike) -> np.ndarray:
+    """A uint16-millimetre depth PNG -> float32 metres with NaN where it holds 0 (invalid)."""
+    d = read_image(path)
+    if d.dtype != np.uint16 or d.ndim != 2:
+        raise InputError("%s is not a 16-bit single-channel depth PNG" % path)
+    m = d.astype(np.float32) / np.float32(1000.0)
+    m[d == 0] = np.nan
+    return m
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing
+
+
+def check_writable_dir(folder: PathLike, create: bool = True) -> Path:
+    """``folder`` as an existing writable directory (created when missing and ``create``).
+
+    Raises OutputError naming the folder when it cannot be created or written.
+    """
+    d = Path(folder)
+    if d.exists() and not d.is_dir():
+        raise OutputError("%s exists and is not a folder: choose another --output-dir" % d)
+    if not d.exists():
+        if not create:
+            raise OutputError("folder %s does not exist: create it or choose another --output-dir" % d)
+        try:
+            d.mkdir(parents=True)
+        except OSError as exc:
+            raise OutputError("cannot create folder %s (%s): choose another --output-dir"
+                              % (d, exc.strerror or exc)) from None
+    if not os.access(str(d), os.W_OK | os.X_OK):
+        raise OutputError("folder %s is not writable: choose another --output-dir" % d)
+    return d
+
+
+def temp_path_for(path: PathLike) -> Path:
+    """A new empty temporary file next to ``path`` that keeps its extension
+    (``.name.XXXX.part.png``: encoders choose the format from it). Raises OutputError when the
+    folder cannot be written."""
+    p = Path(path)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".%s." % p.stem, suffix=".part%s" % p.suffix, dir=str(p.parent))
+    except OSError as exc:
+        raise OutputError("cannot write in %s (%s): choose another --output-dir"
+                          % (p.parent, exc.strerror or exc)) from None
+    os.close(fd)
+    return Path(tmp)
+
+
+@contextlib.contextmanager
+def atomic_path(path: PathLike) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``; on success rename it onto ``path``, else delete it."""
+    tmp = temp_path_for(path)
+    try:
+        yield tmp
+        os.replace(str(tmp), str(path))
+    except BaseException:
+        if tmp.exists():
+            tmp.unlink()
+        raise
+
+
+def write_bytes_atomic(path: PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file and a rename."""
+    with atomic_path(path) as tmp:
+        with open(str(tmp), "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+    return Path(path)
+
+
+def write_npy(path: PathLike, array: np.ndarray) -> Path:
+    """Save ``array`` as .npy atomically (np.save on an open file keeps the exact name)."""
+    with atomic_path(path) as tmp:
+        with open(str(tmp), "wb") as f:
+            np.save(f, np.asarray(array), allow_pickle=False)
+    return Path(path)
+
+
+def depth_to_mm16(depth_m: np.ndarray) -> np.ndarray:
+    """Metres -> uint16 millimetres, 0 where the depth is invalid or does not fit (> 65.535 m)."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    mm = np.round(d * 1000.0)
+    ok = np.isfinite(mm) & (mm >= 1) & (mm <= 65535)
+    return np.where(ok, mm, 0).astype(np.uint16)
+
+
+def encode_image(image: np.ndarray, ext: str = ".png") -> bytes:
+    """Encode an RGB(A)/grayscale uint8/uint16 array to the bytes of an ``ext`` file."""
+    a = np.asarray(image)
+    if a.ndim == 3 and a.shape[2] == 3:
+        a = cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
+    elif a.ndim == 3 and a.shape[2] == 4:
+        a = cv2.cvtColor(a, cv2.COLOR_RGBA2BGRA)
+    ok, buf = cv2.imencode(ext, a)
+    if not ok:
+        raise OutputError("OpenCV cannot encode a %s image of shape %s" % (ext, a.shape))
+    return buf.tobytes()
+
+
+def write_image(path: PathLike, image: np.ndarray) -> Path:
+    """Write an RGB/RGBA/grayscale image (format from the extension) atomically."""
+    return write_bytes_atomic(path, encode_image(image, Path(path).suffix.lower() or ".png"))
+
+
+def write_depth_png(path: PathLike, depth_m: np.ndarray) -> Path:
+    """Write depth in metres as a 16-bit PNG of millimetres (0 = invalid) atomically."""
+    return write_bytes_atomic(path, encode_image(depth_to_mm16(depth_m), ".png"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Video
+
+
+VIDEO_FOURCC = {".avi": "MJPG", ".mp4": "mp4v", ".mkv": "MJPG", ".mov": "mp4v"}
+
+
+class AtomicVideoWriter:
+    """cv2.VideoWriter that writes to a temporary name and renames it at :meth:`close`.
+
+    Frames are RGB uint8 of one size (taken from the first frame). :meth:`abort` (also on an
+    exception inside ``with``) deletes the partial file. Raises OutputError when OpenCV has no
+    encoder for the extension.
+    """
+
+    def __init__(self, path: PathLike, fps: float) -> None:
+        self.path = Path(path)
+        ext = self.path.suffix.lower()
+        if ext not in VIDEO_FOURCC:
+            raise OutputError("cannot write video %s: use one of %s" % (self.path, ", ".join(VIDEO_FOURCC)))
+        self.fourcc = VIDEO_FOURCC[ext]
+        self.fps = float(fps) if fps and fps > 0 else 30.0
+        self._tmp = temp_path_for(self.path)  # type: Optional[Path]
+        self._writer = None
+        self._size = None  # type: Optional[Tuple[int, int]]
+        self.frames = 0
+
+    def write(self, rgb: np.ndarray) -> None:
+        h, w = rgb.shape[:2]
+        if self._writer is None:
+            quiet_opencv()
+            self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*self.fourcc), self.fps, (w, h))
+            if not self._writer.isOpened():
+                self.abort()
+                raise OutputError("OpenCV cannot write %s video %s here: try an .avi output" % (self.fourcc, self.path))
+            self._size = (h, w)
+        elif (h, w) != self._size:
+            raise OutputError("video frame of %dx%d after frames of %dx%d" % (h, w, self._size[0], self._size[1]))
+        self._writer.write(cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
+        self.frames += 1
+
+    def close(self) -> Path:
+        """Finish the file and move it into place (nothing is written for zero frames)."""
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+        if self.frames == 0:
+            self.abort()
+            raise OutputError("no frame was written to %s" % self.path)
+        tmp, self._tmp = self._tmp, None
+        if tmp is not None:
+            os.replace(str(tmp), str(self.path))
+        return self.path
+
+    def abort(self) -> None:
+        """Drop the partial file."""
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+        tmp, self._tmp = self._tmp, None
+        if tmp is not None and tmp.exists():
+            tmp.unlink()
+
+    def __enter__(self) -> "AtomicVideoWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
