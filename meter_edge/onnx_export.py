@@ -5,20 +5,29 @@ The graph: input ``image`` [N, 3, H, W] float32 normalized as the card says, out
 ``meter_edge.card`` (JSON) and into a sidecar ``<file>.json``. The file is written to a
 temporary name and renamed only after ``onnx.checker`` (full shape inference) passes.
 """
+import dataclasses
 import json
 import os
 import tempfile
+import time
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
-from .cards import CARD_METADATA_KEY, ModelCard
+from .cards import CARD_METADATA_KEY, ModelCard, get_dataset, official_card
 from .deps import require
-from .errors import OutputError
+from .errors import CheckpointError, OutputError, ProfileError, UsageError, WeightsNotFoundError
 
 INPUT_NAME = "image"
 OUTPUT_NAME = "depth"
 DEFAULT_OPSET = 13  # the highest opset TensorRT 8.2's ONNX parser takes (JetPack 4.6)
+# The lowest opset this graph is exported and gated at: opset 11 brings Pad with tensor inputs
+# and the Resize/Slice forms TensorRT 8.x parses; 9-10 export too, but no target needs them
+# and they are not tested.
+MIN_OPSET = 11
+# The highest opset tested: at 17 nn.LayerNorm becomes one LayerNormalization node (TRT >= 8.6).
+MAX_OPSET = 17
 
 
 def sidecar_path(onnx_path: Union[str, Path]) -> Path:
@@ -95,3 +104,273 @@ def save_onnx(onnx_model, card: ModelCard, path: Union[str, Path]) -> Path:
     write_atomic(p, onnx_model.SerializeToString())
     write_atomic(sidecar_path(p), (json.dumps(card.to_dict(), indent=2, sort_keys=True) + "\n").encode())
     return p
+
+
+# ---------------------------------------------------------------------------------------------
+# High-level export: arguments -> checked ONNX file with card, behind the equivalence gate.
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ExportResult:
+    """What :func:`export_onnx` produced.
+
+    path: the ONNX file (only written when the gate passed or was skipped); sidecar: its card JSON;
+    gate: the equivalence report (None when ``gate=False``); timings: seconds per stage;
+    ops: node count per op type in the written graph.
+    """
+
+    path: Path
+    sidecar: Path
+    card: ModelCard
+    gate: Optional[Any]
+    timings: Dict[str, float]
+    ops: Dict[str, int] = field(default_factory=dict)
+    optimized: bool = True
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {"path": str(self.path), "sidecar": str(self.sidecar), "card": self.card.to_dict(),
+                "gate": self.gate.to_dict() if self.gate is not None else None,
+                "timings_s": dict(self.timings), "ops": dict(self.ops), "optimized": self.optimized}
+
+
+def default_output_path(card: ModelCard, folder: Union[str, Path] = "export") -> Path:
+    """``export/meter_<variant>_<dataset>_<H>x<W>_<precision>.onnx`` (relative to the cwd)."""
+    h, w = card.input_size
+    return Path(folder) / ("meter_%s_%s_%dx%d_%s.onnx" % (card.variant, card.dataset, h, w, card.precision))
+
+
+def resolve_profile(profile: Any):
+    """A Profile object for ``profile`` (None, a loaded Profile, a name or a TOML path)."""
+    if profile is None or not isinstance(profile, (str, Path)):
+        return profile
+    try:
+        from .targets import load_profile
+    except ImportError:
+        raise ProfileError("target profiles are not available in this install (meter_edge.targets is "
+                           "missing): leave out --profile") from None
+    return load_profile(profile)
+
+
+def check_opset(opset: Optional[int], profile: Any = None) -> int:
+    """The opset to export at: ``opset`` if given (checked), else DEFAULT_OPSET capped by nothing.
+
+    Raises UsageError for an opset below MIN_OPSET or above MAX_OPSET, and for an opset above
+    the profile's ``max_opset`` (never lowered silently).
+    """
+    limit = getattr(profile, "max_opset", None) if profile is not None else None
+    if opset is None:
+        opset = DEFAULT_OPSET
+        if limit is not None and limit < opset:
+            raise UsageError("target %s parses ONNX opsets up to %d, below the %d this graph is built for: "
+                             "pass --opset %d..%d explicitly if you know it parses"
+                             % (profile.name, limit, opset, MIN_OPSET, limit))
+    opset = int(opset)
+    if opset < MIN_OPSET:
+        raise UsageError("opset %d is below %d, the lowest this graph needs (Pad/Slice with tensor inputs): "
+                         "pass --opset %d or higher" % (opset, MIN_OPSET, MIN_OPSET))
+    if opset > MAX_OPSET:
+        raise UsageError("opset %d is above %d, the highest meter-edge exports and tests: pass --opset %d..%d"
+                         % (opset, MAX_OPSET, MIN_OPSET, MAX_OPSET))
+    if limit is not None and opset > limit:
+        raise UsageError("target %s parses ONNX opsets up to %d, not %d: pass --opset %d or lower, or another "
+                         "--profile" % (profile.name, limit, opset, limit))
+    return opset
+
+
+def _resolve_source_weights(variant: str, dataset: str, weights: Any, random_init: bool
+                            ) -> Tuple[Optional[Path], Optional[str], Optional[str]]:
+    """(checkpoint path, card checkpoint name, sha256) for the export's weights arguments."""
+    from . import weights as official
+
+    if random_init and weights is not None:
+        raise UsageError("--random-init and --weights contradict each other: pass one of them")
+    if random_init:
+        return None, None, None
+    if weights is None:
+        if variant == "test":
+            raise UsageError("variant test has no official checkpoint: pass random_init=True or weights=<path>")
+        ck = official.official_for(variant, dataset)
+        if not official.is_cached(ck):
+            raise WeightsNotFoundError("official checkpoint %s is not cached: %s; or pass --weights PATH, or "
+                                       "--random-init for an untrained model" % (ck.name, official.fetch_hint(ck)))
+        weights = ck.name
+    text = str(weights)
+    if official.is_official_name(text) and not Path(text).exists():
+        ck = official.get_official(text)
+        if ck.dataset != dataset:
+            raise UsageError("checkpoint %s was trained on %s but the export is for --dataset %s: pass "
+                             "--dataset %s" % (ck.name, ck.dataset, dataset, ck.dataset))
+        path = official.resolve(ck.name)
+    else:
+        path = Path(text).expanduser()
+        if not path.is_file():
+            raise CheckpointError("checkpoint %s does not exist: give a file path or an official name such as "
+                                  "nyu-xxs (see `meter-edge weights list`)" % text)
+    known = official.identify(path)
+    if known is not None and known.dataset != dataset:
+        raise UsageError("%s is the official %s checkpoint (trained on %s) but the export is for --dataset %s: "
+                         "pass --dataset %s" % (path, known.name, known.dataset, dataset, known.dataset))
+    name = known.name if known is not None else path.name
+    return path, name, official.sha256_file(path)
+
+
+def _temp_path_beside(path: Path) -> Path:
+    fd, tmp = tempfile.mkstemp(prefix=".%s." % path.name, suffix=".part.onnx", dir=str(path.parent))
+    os.close(fd)
+    return Path(tmp)
+
+
+def count_ops(onnx_model) -> Dict[str, int]:
+    """Node count per op type (main graph)."""
+    counts = {}  # type: Dict[str, int]
+    for n in onnx_model.graph.node:
+        counts[n.op_type] = counts.get(n.op_type, 0) + 1
+    return dict(sorted(counts.items()))
+
+
+def export_onnx(variant: str, *, dataset: str = "nyu", weights: Any = None, random_init: bool = False,
+                input_size: Any = None, opset: Optional[int] = None, profile: Any = None,
+                dynamic_batch: bool = False, fp16: bool = False, fp16_keep_fp32: Sequence[str] = ("layernorm", "softmax"),
+                optimize: bool = True, bake_normalization: bool = False,
+                output: Optional[Union[str, Path]] = None, overwrite: bool = False,
+                gate: bool = True, gate_images: Sequence[Union[str, Path]] = (), gate_seeds: Sequence[int] = (0, 1),
+                atol: Optional[float] = None, rtol: Optional[float] = None, seed: int = 0) -> ExportResult:
+    """Export METER ``variant`` to a checked ONNX file with its model card, behind the gate.
+
+    weights: None (the official checkpoint for (variant, dataset), which must be cached), a path
+    or an official name; ``random_init=True`` for untrained weights (seeded by ``seed``).
+    input_size: (H, W) or "HxW" (default: the dataset's). opset: default DEFAULT_OPSET; a
+    ``profile`` (name, TOML path or Profile) caps the opset and says whether fp16 may be used.
+    optimize: export the faster, equivalent graph (export_modules + graph_opt) instead of a
+    plain trace. gate: compare PyTorch with ONNX Runtime (CPU) on seeded random inputs
+    (``gate_seeds``) and ``gate_images`` with (atol, rtol) (defaults per precision, see
+    :mod:`meter_edge.gate`).
+
+    Promises: the file at the output path (default :func:`default_output_path`) exists only if
+    the graph passed ``onnx.checker`` (full shape inference) and the gate; it is written
+    through a temporary file and a rename, then its sidecar ``.json``.
+    Raises UsageError / InputSizeError / ProfileError / CheckpointError / WeightsNotFoundError /
+    OutputError before any work for bad arguments, and ``gate.GateFailedError`` (carrying the
+    report) when the gate fails, in which case nothing is left at the output path.
+    """
+    from . import gate as gate_mod
+    from .sizes import parse_input_size
+    from .variants import get_variant
+
+    t_start = time.perf_counter()
+    v = get_variant(variant).name
+    ds = get_dataset(dataset).name
+    prof = resolve_profile(profile)
+    opset = check_opset(opset, prof)
+    precision = "fp16" if fp16 else "fp32"
+    if prof is not None and precision not in tuple(getattr(prof, "precisions", ("fp32",))):
+        raise UsageError("target %s cannot run %s (it runs %s): leave out --fp16 or choose another --profile"
+                         % (prof.name, precision, ", ".join(prof.precisions)))
+    keep = _check_keep_fp32(fp16_keep_fp32)
+    size = parse_input_size(input_size) if input_size is not None else get_dataset(ds).input_size
+    tol = gate_mod.resolve_tolerance(precision, atol, rtol)
+    images = [Path(p) for p in gate_images]
+    for img in images:
+        if not img.is_file():
+            raise UsageError("gate image %s does not exist: pass an existing image file to --image" % img)
+    ckpt_path, ckpt_name, ckpt_sha = _resolve_source_weights(v, ds, weights, random_init)
+    card = dataclasses.replace(official_card(v, ds), input_size=tuple(size), opset=opset, precision=precision,
+                               checkpoint=ckpt_name, checkpoint_sha256=ckpt_sha,
+                               normalization_in_graph=bool(bake_normalization))
+    if output is None:
+        out = default_output_path(card)
+        out.parent.mkdir(parents=True, exist_ok=True)
+    else:
+        out = Path(output).expanduser()
+    out = check_output_path(out, overwrite)
+    side = sidecar_path(out)
+    if side.exists() and not overwrite:
+        raise OutputError("%s exists: pass --overwrite to replace it, or choose another --output" % side)
+
+    torch = require("torch", "exporting")
+    onnx = require("onnx", "exporting")
+    from .model import create_model
+
+    timings = {}  # type: Dict[str, float]
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = create_model(v, weights=ckpt_path)
+    reference = reference_module(model, card)
+    tmp = _temp_path_beside(out)
+    try:
+        t0 = time.perf_counter()
+        if optimize:
+            from .export_modules import to_export_form
+
+            traced = to_export_form(reference)
+        else:
+            traced = reference
+        torch_export(traced, size, tmp, opset=opset, dynamic_batch=dynamic_batch)
+        timings["export_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        onnx_model = onnx.load(str(tmp))
+        if optimize:
+            from .graph_opt import optimize_graph
+
+            onnx_model = optimize_graph(onnx_model)
+        if fp16:
+            from .graph_opt import convert_to_fp16
+
+            onnx_model = convert_to_fp16(onnx_model, keep_fp32=keep)
+        embed_card(onnx_model, card)
+        onnx.checker.check_model(onnx_model, full_check=True)
+        onnx.save(onnx_model, str(tmp))
+        timings["optimize_s"] = time.perf_counter() - t0
+        report = None
+        if gate:
+            t0 = time.perf_counter()
+            cases = gate_mod.make_gate_inputs(card, seeds=gate_seeds, images=images,
+                                              batch=2 if dynamic_batch else 1)
+            report = gate_mod.run_gate(tmp, torch_reference_fn(reference), cases, tol, card=card)
+            timings["gate_s"] = time.perf_counter() - t0
+            if not report.passed:
+                raise gate_mod.GateFailedError(report, out)
+        os.replace(str(tmp), str(out))
+        write_atomic(side, (json.dumps(card.to_dict(), indent=2, sort_keys=True) + "\n").encode())
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    timings["total_s"] = time.perf_counter() - t_start
+    return ExportResult(out, side, card, report, timings, count_ops(onnx_model), optimize)
+
+
+FP16_KEEP_CHOICES = ("layernorm", "softmax")
+
+
+def _check_keep_fp32(keep: Sequence[str]) -> Tuple[str, ...]:
+    if isinstance(keep, str):
+        keep = [k for k in keep.split(",") if k.strip()]
+    names = tuple(str(k).strip().lower() for k in keep)
+    if names == ("none",):
+        return ()
+    bad = [k for k in names if k not in FP16_KEEP_CHOICES]
+    if bad:
+        raise UsageError("unknown --fp16-keep-fp32 value %r: use a comma list of %s, or none"
+                         % (bad[0], ", ".join(FP16_KEEP_CHOICES)))
+    return names
+
+
+def reference_module(model, card: ModelCard):
+    """The PyTorch function the ONNX graph must equal: ``model``, behind the card's normalization
+    when ``card.normalization_in_graph`` (then the graph takes RGB in [0, 1])."""
+    if not card.normalization_in_graph:
+        return model.eval()
+    from .export_modules import NormalizedModel
+
+    return NormalizedModel(model, card.normalization).eval()
+
+
+def torch_reference_fn(module):
+    """A numpy -> numpy callable running ``module`` in float32 under ``torch.no_grad``."""
+    torch = require("torch", "the PyTorch side of the gate")
+
+    def run(x):
+        with torch.no_grad():
+            return module(torch.from_numpy(x)).numpy()
+
+    return run

@@ -1,0 +1,327 @@
+"""The numerical-equivalence gate: does an ONNX file compute the same function as PyTorch?
+
+Polygraphy's semantics: an element fails when its error exceeds BOTH tolerances,
+``|a - b| > atol and |a - b| > rtol * |b|`` (b is the reference). A report per output gives
+max/mean/median absolute and relative error and the smallest atol (at the given rtol) and rtol
+(at the given atol) that would pass; the report has a truth value. Only the CLI turns a failed
+report into an exit code; :func:`meter_edge.onnx_export.export_onnx` raises GateFailedError.
+
+Default tolerances (outputs are depth in cm for NYU and dm for KITTI, values up to ~1000):
+  fp32: atol 1e-2, rtol 1e-3. Measured, ONNX Runtime CPU vs PyTorch 2.13 CPU on the official
+        XXS checkpoints, seeded random inputs and the ../shared/data images: the plain graph
+        differs by at most ~2e-4 (abs), the optimized graph (folded convs, re-laid-out
+        transformer) by at most ~1e-3; 1e-2 cm is 0.1 mm, far below any depth that matters, and
+        a real bug (a wrong weight, a swapped patch) misses it by orders of magnitude.
+  fp16: atol 5.0, rtol 2e-2 (2 %), plus depth metrics of fp16 against the fp32 reference
+        (REL, RMSE in metres, delta1) on real images. FP16 keeps 10 mantissa bits: ~1e-3 relative
+        per op, accumulated over ~60 layers; the measured max rel error is about 1 %.
+
+This module is numpy + onnxruntime only (torch-free), so ``meter-edge check --load-io`` runs on
+a device. The PyTorch reference is a callable passed in by host-side code.
+"""
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from .cards import ModelCard
+from .errors import InputError, MeterEdgeError, UsageError
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    atol: float
+    rtol: float
+
+
+DEFAULT_TOLERANCES = {"fp32": Tolerance(1e-2, 1e-3), "fp16": Tolerance(5.0, 2e-2)}  # type: Dict[str, Tolerance]
+
+
+def resolve_tolerance(precision: str, atol: Optional[float] = None, rtol: Optional[float] = None) -> Tolerance:
+    """The precision's default tolerance with the given overrides; raise UsageError if negative."""
+    base = DEFAULT_TOLERANCES[precision]
+    t = Tolerance(base.atol if atol is None else float(atol), base.rtol if rtol is None else float(rtol))
+    if not (t.atol >= 0 and t.rtol >= 0):
+        raise UsageError("tolerances must be >= 0, got atol=%r rtol=%r" % (t.atol, t.rtol))
+    return t
+
+
+class GateFailedError(MeterEdgeError):
+    """The ONNX graph's outputs differ from PyTorch's beyond the tolerances; ``.report`` has the numbers."""
+
+    exit_code = 1
+
+    def __init__(self, report: "GateReport", path: Optional[Union[str, Path]] = None) -> None:
+        worst = report.worst()
+        where = " (nothing written to %s)" % path if path is not None else ""
+        msg = ("equivalence gate failed: %s/%s max abs error %.3g, %d of %d elements beyond atol=%g and rtol=%g%s; "
+               "rerun with larger --atol/--rtol only if the error is expected"
+               % (worst.case, worst.name, worst.max_abs, worst.failed, worst.total, report.tolerance.atol,
+                  report.tolerance.rtol, where)) if worst is not None else "equivalence gate failed%s" % where
+        super().__init__(msg)
+        self.report = report
+
+
+@dataclass(frozen=True)
+class OutputReport:
+    """Errors of one output on one input case (``actual`` vs the reference ``expected``)."""
+
+    case: str
+    name: str
+    shape: Tuple[int, ...]
+    max_abs: float
+    mean_abs: float
+    median_abs: float
+    max_rel: float
+    mean_rel: float
+    median_rel: float
+    min_atol: float   # the smallest atol that passes at the report's rtol
+    min_rtol: float   # the smallest rtol that passes at the report's atol (inf if a zero reference fails)
+    failed: int
+    total: int
+    atol: float
+    rtol: float
+
+    @property
+    def passed(self) -> bool:
+        return self.failed == 0
+
+    def __bool__(self) -> bool:
+        return self.passed
+
+
+def compare_arrays(actual: np.ndarray, expected: np.ndarray, tol: Tolerance, *, case: str = "input",
+                   name: str = "depth") -> OutputReport:
+    """Compare ``actual`` with the reference ``expected`` under Polygraphy's rule.
+
+    A shape mismatch or a non-finite value in ``actual`` counts as failing every element.
+    """
+    a = np.asarray(actual, dtype=np.float64)
+    b = np.asarray(expected, dtype=np.float64)
+    total = int(b.size)
+    if a.shape != b.shape:
+        inf = float("inf")
+        return OutputReport(case, name, tuple(a.shape), inf, inf, inf, inf, inf, inf, inf, inf, total, total,
+                            tol.atol, tol.rtol)
+    diff = np.abs(a - b)
+    diff = np.where(np.isfinite(diff), diff, np.inf)
+    mag = np.abs(b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(mag > 0, diff / np.where(mag > 0, mag, 1.0), np.where(diff > 0, np.inf, 0.0))
+    bad = (diff > tol.atol) & (diff > tol.rtol * mag)
+    beyond_rtol = diff > tol.rtol * mag
+    beyond_atol = diff > tol.atol
+    min_atol = float(diff[beyond_rtol].max()) if beyond_rtol.any() else 0.0
+    min_rtol = float(rel[beyond_atol].max()) if beyond_atol.any() else 0.0
+    return OutputReport(case, name, tuple(b.shape), float(diff.max()) if total else 0.0,
+                        float(diff.mean()) if total else 0.0, float(np.median(diff)) if total else 0.0,
+                        float(rel.max()) if total else 0.0, float(rel.mean()) if total else 0.0,
+                        float(np.median(rel)) if total else 0.0, min_atol, min_rtol, int(bad.sum()), total,
+                        tol.atol, tol.rtol)
+
+
+def depth_agreement(pred: np.ndarray, ref: np.ndarray, card: ModelCard) -> Dict[str, float]:
+    """REL, RMSE (metres) and delta1 of ``pred`` against ``ref`` (raw outputs in the card's unit),
+    both clamped to the card's [min_depth, cap] as the runtime does."""
+    m = card.metres_per_unit
+    p = np.clip(np.asarray(pred, np.float64) * m, card.min_depth_m, card.depth_cap_m).ravel()
+    g = np.clip(np.asarray(ref, np.float64) * m, card.min_depth_m, card.depth_cap_m).ravel()
+    ratio = np.maximum(p / g, g / p)
+    return {"rel": float(np.mean(np.abs(p - g) / g)), "rmse_m": float(np.sqrt(np.mean((p - g) ** 2))),
+            "delta1": float(np.mean(ratio < 1.25))}
+
+
+@dataclass
+class GateReport:
+    """All comparisons of one gate run; true when every output of every case passed."""
+
+    tolerance: Tolerance
+    precision: str
+    outputs: List[OutputReport]
+    label: str = "onnxruntime vs pytorch"
+    depth_metrics: Optional[Dict[str, float]] = None   # fp16: vs the fp32 reference on real images
+    depth_metrics_images: int = 0
+    providers: List[str] = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.outputs) and all(o.passed for o in self.outputs)
+
+    def __bool__(self) -> bool:
+        return self.passed
+
+    def worst(self) -> Optional[OutputReport]:
+        failing = [o for o in self.outputs if not o.passed] or self.outputs
+        return max(failing, key=lambda o: (o.failed, o.max_abs)) if failing else None
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {"passed": self.passed, "label": self.label, "precision": self.precision,
+                "atol": self.tolerance.atol, "rtol": self.tolerance.rtol, "providers": list(self.providers),
+                "outputs": [dict(asdict(o), shape=list(o.shape), passed=o.passed) for o in self.outputs],
+                "depth_metrics": self.depth_metrics, "depth_metrics_images": self.depth_metrics_images}
+
+    def format_table(self) -> str:
+        """A readable table: one row per (case, output), then the verdict."""
+        lines = ["equivalence gate (%s, %s): atol=%g rtol=%g, an element fails when it exceeds both"
+                 % (self.label, self.precision, self.tolerance.atol, self.tolerance.rtol)]
+        head = "%-22s %-6s %10s %10s %10s %10s %10s %10s %9s %s" % (
+            "case", "output", "max abs", "mean abs", "med abs", "max rel", "min atol", "min rtol", "failed", "")
+        lines.append(head)
+        for o in self.outputs:
+            lines.append("%-22s %-6s %10.3g %10.3g %10.3g %10.3g %10.3g %10.3g %9s %s" % (
+                o.case[:22], o.name[:6], o.max_abs, o.mean_abs, o.median_abs, o.max_rel, o.min_atol, o.min_rtol,
+                "%d/%d" % (o.failed, o.total), "ok" if o.passed else "FAIL"))
+        if self.depth_metrics is not None:
+            d = self.depth_metrics
+            lines.append("fp16 vs fp32 depth on %d real image(s): REL %.5f  RMSE %.5f m  delta1 %.5f"
+                         % (self.depth_metrics_images, d["rel"], d["rmse_m"], d["delta1"]))
+        lines.append("gate %s" % ("PASSED" if self.passed else "FAILED"))
+        return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs
+# ---------------------------------------------------------------------------------------------
+
+GateCase = Tuple[str, np.ndarray, bool]  # (name, input array, is a real image)
+
+
+def bundled_images() -> List[Path]:
+    """Sample images shipped in ``meter_edge/data`` (may be none)."""
+    folder = Path(__file__).resolve().parent / "data"
+    return sorted(p for p in folder.glob("*") if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+
+
+def read_image_rgb(path: Union[str, Path]) -> np.ndarray:
+    """An image file as (H, W, 3) uint8 RGB; raise InputError if it cannot be read."""
+    from .runtime.preprocess import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError("cannot read image %s: give a PNG or JPEG file" % path)
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def make_gate_inputs(card: ModelCard, *, seeds: Sequence[int] = (0, 1),
+                     images: Sequence[Union[str, Path]] = (), batch: int = 1,
+                     use_bundled: bool = True) -> List[GateCase]:
+    """Seeded random inputs and preprocessed real images for ``card``'s graph.
+
+    Random inputs follow what the graph sees in use: N(0, 1) for standardized input, U[0, 1)
+    for unit-range input (KITTI, or normalization baked into the graph), ImageNet-normalized
+    U[0, 1) for "imagenet". Images go through the runtime's own preprocess. ``batch`` > 1
+    (dynamic-batch graphs) stacks the first image/random input with others.
+    """
+    from .runtime.preprocess import IMAGENET_MEAN, IMAGENET_STD, preprocess
+
+    h, w = card.input_size
+    cases = []  # type: List[GateCase]
+    for s in seeds:
+        rng = np.random.default_rng(int(s))
+        shape = (batch, 3, h, w)
+        if card.normalization == "standardize" and not card.normalization_in_graph:
+            x = rng.standard_normal(shape, dtype=np.float32)
+        else:
+            x = rng.random(shape, dtype=np.float32)
+            if card.normalization == "imagenet" and not card.normalization_in_graph:
+                x = (x - IMAGENET_MEAN[:, None, None]) / IMAGENET_STD[:, None, None]
+        cases.append(("random seed=%d" % s, np.ascontiguousarray(x, dtype=np.float32), False))
+    paths = list(images) + (bundled_images() if use_bundled and not images else [])
+    for p in paths:
+        x = preprocess(read_image_rgb(p), card)
+        if batch > 1:
+            x = np.concatenate([x] * batch, axis=0)
+        cases.append((Path(p).name, x, True))
+    return cases
+
+
+# ---------------------------------------------------------------------------------------------
+# Running
+# ---------------------------------------------------------------------------------------------
+
+def run_onnxruntime(model_path: Union[str, Path], cases: Sequence[GateCase]) -> Tuple[List[np.ndarray], List[str]]:
+    """Outputs of the ONNX file on every case with onnxruntime's CPU provider (the gate's reference
+    provider: deterministic and available everywhere)."""
+    from .runtime.backends import OnnxRuntimeRunner
+
+    runner = OnnxRuntimeRunner(model_path, providers=["cpu"])
+    outs = [runner.infer({runner.input_name: x})[runner.output_names[0]] for _, x, _ in cases]
+    return outs, runner.providers
+
+
+def compare_cases(cases: Sequence[GateCase], actual: Sequence[np.ndarray], expected: Sequence[np.ndarray],
+                  tol: Tolerance, *, precision: str, card: Optional[ModelCard] = None,
+                  label: str = "onnxruntime vs pytorch", output_name: str = "depth") -> GateReport:
+    """A GateReport of ``actual`` against ``expected`` per case; for fp16 also the depth metrics on
+    the real-image cases."""
+    reports = [compare_arrays(a, e, tol, case=c[0], name=output_name) for c, a, e in zip(cases, actual, expected)]
+    report = GateReport(tol, precision, reports, label=label)
+    if precision == "fp16" and card is not None:
+        real = [(a, e) for c, a, e in zip(cases, actual, expected) if c[2]]
+        if real:
+            per = [depth_agreement(a, e, card) for a, e in real]
+            report.depth_metrics = {k: float(np.mean([m[k] for m in per])) for k in per[0]}
+            report.depth_metrics_images = len(real)
+    return report
+
+
+def run_gate(model_path: Union[str, Path], reference: Callable[[np.ndarray], np.ndarray],
+             cases: Sequence[GateCase], tol: Tolerance, *, card: ModelCard) -> GateReport:
+    """Run the ONNX file (onnxruntime CPU) and ``reference`` (PyTorch, fp32) on ``cases`` and compare."""
+    if not cases:
+        raise UsageError("the gate needs at least one input: give a seed or an image")
+    actual, providers = run_onnxruntime(model_path, cases)
+    expected = [reference(x) for _, x, _ in cases]
+    report = compare_cases(cases, actual, expected, tol, precision=card.precision, card=card)
+    report.providers = providers
+    return report
+
+
+# ---------------------------------------------------------------------------------------------
+# Input/output files, for comparing a device's outputs with the host's later
+# ---------------------------------------------------------------------------------------------
+
+def save_io(path: Union[str, Path], cases: Sequence[GateCase], outputs: Sequence[np.ndarray],
+            card: ModelCard, providers: Sequence[str] = ()) -> Path:
+    """Write inputs, outputs, case names and the card to an ``.npz`` atomically."""
+    p = Path(path)
+    if not p.parent.is_dir():
+        raise UsageError("folder %s does not exist: create it or choose another --save-io path" % p.parent)
+    arrays = {}  # type: Dict[str, Any]
+    for i, ((name, x, real), y) in enumerate(zip(cases, outputs)):
+        arrays["input_%03d" % i] = x
+        arrays["output_%03d" % i] = np.asarray(y)
+    meta = {"cases": [[c[0], bool(c[2])] for c in cases], "card": card.to_dict(), "providers": list(providers),
+            "format": "meter-edge-io/1"}
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    fd, tmp = tempfile.mkstemp(prefix=".%s." % p.name, suffix=".part.npz", dir=str(p.parent))
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, str(p))
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return p
+
+
+def load_io(path: Union[str, Path]) -> Tuple[List[GateCase], List[np.ndarray], Dict[str, Any]]:
+    """Read a file written by :func:`save_io`: (cases, outputs, meta). Raise InputError if malformed."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError("io file %s does not exist: write one with `meter-edge check MODEL --save-io FILE`" % p)
+    try:
+        with np.load(str(p), allow_pickle=False) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            n = len(meta["cases"])
+            cases = [(str(meta["cases"][i][0]), z["input_%03d" % i].astype(np.float32), bool(meta["cases"][i][1]))
+                     for i in range(n)]
+            outputs = [z["output_%03d" % i] for i in range(n)]
+    except (OSError, KeyError, ValueError, TypeError) as exc:
+        raise InputError("%s is not a meter-edge io file (%s): write one with `meter-edge check --save-io`"
+                         % (p, str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__)) from None
+    return cases, outputs, meta

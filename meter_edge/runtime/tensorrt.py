@@ -1,0 +1,342 @@
+"""TensorRT for the device: engine build and cache, a runner, ORT's TensorRT EP, trtexec lines.
+
+Importable without TensorRT (py3.8, torch-free): ``tensorrt`` and ``pycuda`` are imported only
+inside :func:`build_engine` and :class:`TensorRTRunner`, and a missing one raises
+BackendUnavailableError saying what to install.
+
+Two device paths, because JetPack 4.6 ships TensorRT's Python bindings for python3.6 only:
+- native: ``tensorrt`` + ``pycuda`` (system python3.6 on the board, or JetPack 5/6);
+- onnxruntime's TensorRT execution provider (the Python 3.8 container of Dockerfile.jetson),
+  configured by :func:`ort_tensorrt_provider_options` with its own engine cache.
+
+Engines are not portable between devices or TensorRT versions (jetson.md [70]), so the cache key
+is the ONNX file's sha256 + TensorRT version + device name + precision (+ workspace); each
+engine gets a sidecar JSON with those facts, never a custom header in the engine file.
+"""
+import hashlib
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from ..deps import require
+from ..errors import BackendUnavailableError, BudgetExceededError, InputError, UsageError
+
+MIB = 1 << 20
+# Workspace = a quarter of the memory budget: the rest holds the engine, activations, the
+# process itself and the CUDA context (~few hundred MB on a Nano). Capped at 1 GiB and lowered
+# from the 1 GiB defaults of many samples, the known fix for OOM during builds on Nano [79].
+WORKSPACE_FRACTION = 0.25
+WORKSPACE_MAX_BYTES = 1 << 30
+WORKSPACE_MIN_BYTES = 16 * MIB
+TRTEXEC = "/usr/src/tensorrt/bin/trtexec"  # jetson.md [71]
+PRECISIONS = ("fp32", "fp16")
+
+
+def workspace_bytes(memory_budget_mb: int, fraction: float = WORKSPACE_FRACTION) -> int:
+    """Builder workspace for a memory budget: ``fraction`` of it, whole MiB, at most 1 GiB.
+
+    Raises BudgetExceededError when that leaves less than 16 MiB (no useful engine builds there).
+    """
+    if memory_budget_mb <= 0:
+        raise UsageError("memory budget must be positive, got %r MB" % memory_budget_mb)
+    n = int(memory_budget_mb * fraction) * MIB
+    n = min(n, WORKSPACE_MAX_BYTES)
+    if n < WORKSPACE_MIN_BYTES:
+        raise BudgetExceededError(
+            "a memory budget of %d MB leaves a TensorRT workspace of %d MiB, under the %d MiB minimum: "
+            "raise the budget" % (memory_budget_mb, n // MIB, WORKSPACE_MIN_BYTES // MIB))
+    return n
+
+
+def set_workspace(config: Any, trt: Any, nbytes: int) -> str:
+    """Set the builder workspace on ``config`` with whichever API this TensorRT has; returns its name.
+
+    TRT 8.4+: ``config.set_memory_pool_limit(trt.MemoryPoolType.WORKSPACE, n)``; TRT 8.0-8.3
+    (JetPack 4.6): ``config.max_workspace_size = n`` (jetson.md §4.2, [62][64]). Probed, not
+    assumed from a version string. Raises BackendUnavailableError when neither exists.
+    """
+    pool_type = getattr(getattr(trt, "MemoryPoolType", None), "WORKSPACE", None)
+    if hasattr(config, "set_memory_pool_limit") and pool_type is not None:
+        config.set_memory_pool_limit(pool_type, int(nbytes))
+        return "set_memory_pool_limit"
+    if hasattr(config, "max_workspace_size"):
+        config.max_workspace_size = int(nbytes)
+        return "max_workspace_size"
+    raise BackendUnavailableError("this TensorRT has neither IBuilderConfig.set_memory_pool_limit nor "
+                                  "max_workspace_size: use TensorRT 8.x-10.x")
+
+
+def engine_cache_key(onnx_sha256: str, tensorrt_version: str, device_name: str, precision: str,
+                     workspace: Optional[int] = None) -> str:
+    """A stable 24-hex key for one engine: the inputs that make an engine valid or not."""
+    if precision not in PRECISIONS:
+        raise UsageError("precision %r is not one of %s" % (precision, ", ".join(PRECISIONS)))
+    facts = {"onnx_sha256": onnx_sha256, "tensorrt": str(tensorrt_version), "device": str(device_name),
+             "precision": precision, "workspace": workspace}
+    return hashlib.sha256(json.dumps(facts, sort_keys=True).encode()).hexdigest()[:24]
+
+
+def default_cache_dir() -> Path:
+    """$METER_EDGE_HOME/engines (default ~/.cache/meter-edge/engines)."""
+    env = os.environ.get("METER_EDGE_HOME")
+    home = Path(env).expanduser() if env else Path.home() / ".cache" / "meter-edge"
+    return home / "engines"
+
+
+def engine_paths(cache_dir: Union[str, Path], onnx_path: Union[str, Path], key: str) -> Tuple[Path, Path]:
+    """(engine, sidecar JSON) paths: ``<onnx stem>-<key>.engine`` and ``.engine.json``."""
+    stem = Path(onnx_path).stem
+    engine = Path(cache_dir) / ("%s-%s.engine" % (stem, key))
+    return engine, engine.with_name(engine.name + ".json")
+
+
+def sha256_file(path: Union[str, Path]) -> str:
+    h = hashlib.sha256()
+    with open(str(path), "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def device_name() -> str:
+    """The board model (/proc/device-tree/model) or "unknown-device"; part of the cache key."""
+    from ..targets import detect_jetson
+
+    return detect_jetson() or "unknown-device"
+
+
+def trtexec_command(onnx_path: Union[str, Path], *, precision: str = "fp16", workspace: Optional[int] = None,
+                    engine_path: Optional[Union[str, Path]] = None, tensorrt_version: str = "8.2.1",
+                    input_name: Optional[str] = None, input_shape: Optional[Sequence[int]] = None,
+                    warmup_ms: int = 500, avg_runs: int = 100, trtexec: str = TRTEXEC) -> List[str]:
+    """The trtexec command line equivalent to our build + benchmark (as an argv list).
+
+    Workspace flag by version: TRT < 8.4 ``--workspace=<MiB>``; 8.4+ ``--memPoolSize=workspace:<MiB>``
+    (TRT 10 removed --workspace, jetson.md [72]). ``--shapes`` only for a dynamic input, which
+    METER's exported graph does not have unless exported with a dynamic batch.
+    """
+    if precision not in PRECISIONS:
+        raise UsageError("precision %r is not one of %s" % (precision, ", ".join(PRECISIONS)))
+    argv = [trtexec, "--onnx=%s" % onnx_path]
+    if engine_path is not None:
+        argv.append("--saveEngine=%s" % engine_path)
+    if precision == "fp16":
+        argv.append("--fp16")
+    if workspace is not None:
+        mib = max(1, int(workspace) // MIB)
+        if _version_tuple(tensorrt_version) >= (8, 4):
+            argv.append("--memPoolSize=workspace:%d" % mib)
+        else:
+            argv.append("--workspace=%d" % mib)
+    if input_name and input_shape:
+        argv.append("--shapes=%s:%s" % (input_name, "x".join(str(int(d)) for d in input_shape)))
+    argv += ["--warmUp=%d" % warmup_ms, "--avgRuns=%d" % avg_runs]
+    return argv
+
+
+def _version_tuple(text: str) -> Tuple[int, ...]:
+    out = []
+    for part in str(text).split("."):
+        digits = "".join(ch for ch in part if ch.isdigit())
+        if not digits:
+            break
+        out.append(int(digits))
+    return tuple(out)
+
+
+def ort_tensorrt_provider_options(precision: str, workspace: int,
+                                  cache_dir: Optional[Union[str, Path]] = None) -> Dict[str, str]:
+    """Options for onnxruntime's TensorrtExecutionProvider with its engine cache (jetson.md [59]).
+
+    Values are strings "True"/"False"/digits, the form ORT 1.11's Python binding parses for
+    every TRT option (it rejects other spellings of booleans).
+    """
+    if precision not in PRECISIONS:
+        raise UsageError("precision %r is not one of %s" % (precision, ", ".join(PRECISIONS)))
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir() / "ort-trt"
+    return {
+        "trt_fp16_enable": "True" if precision == "fp16" else "False",
+        "trt_engine_cache_enable": "True",
+        "trt_engine_cache_path": str(cache),
+        "trt_max_workspace_size": str(int(workspace)),
+    }
+
+
+def tensorrt_available() -> bool:
+    """True when ``import tensorrt`` would work (without importing it)."""
+    import importlib.util
+
+    return importlib.util.find_spec("tensorrt") is not None
+
+
+def _require_tensorrt():
+    trt = require("tensorrt", "the tensorrt backend")
+    return trt
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=".%s." % path.name, suffix=".part", dir=str(path.parent))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, str(path))
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def build_engine(onnx_path: Union[str, Path], *, precision: str, workspace: int, trt: Any = None) -> bytes:
+    """Parse ``onnx_path`` and build a serialized engine at ``precision`` with ``workspace`` bytes.
+
+    Raises BackendUnavailableError (no TensorRT), UsageError (fp16 asked on a GPU without fast
+    FP16: we do not silently fall back), InputError (the parser rejects the graph; the first
+    parser errors are in the message).
+    """
+    trt = trt or _require_tensorrt()
+    logger = trt.Logger(trt.Logger.WARNING)
+    builder = trt.Builder(logger)
+    network = builder.create_network(1 << int(trt.NetworkDefinitionCreationFlag.EXPLICIT_BATCH))
+    parser = trt.OnnxParser(network, logger)
+    with open(str(onnx_path), "rb") as f:
+        ok = parser.parse(f.read())
+    if not ok:
+        errors = [str(parser.get_error(i)) for i in range(parser.num_errors)]
+        raise InputError("TensorRT cannot parse %s: %s; export with --opset 13 for JetPack 4.6"
+                         % (onnx_path, "; ".join(errors[:3]) or "unknown error"))
+    config = builder.create_builder_config()
+    set_workspace(config, trt, workspace)
+    if precision == "fp16":
+        if not builder.platform_has_fast_fp16:
+            raise UsageError("this GPU has no fast FP16: benchmark with --precision fp32")
+        config.set_flag(trt.BuilderFlag.FP16)
+    if hasattr(builder, "build_serialized_network"):
+        data = builder.build_serialized_network(network, config)
+        blob = bytes(data) if data is not None else None
+    else:  # TRT < 8.0
+        engine = builder.build_engine(network, config)
+        blob = bytes(engine.serialize()) if engine is not None else None
+    if not blob:
+        raise BudgetExceededError("TensorRT could not build an engine for %s within a %d MiB workspace: see the "
+                                  "TensorRT log above; on a Nano add swap or close the desktop" % (onnx_path, workspace // MIB))
+    return blob
+
+
+def load_or_build_engine(onnx_path: Union[str, Path], *, precision: str, workspace: int,
+                         cache_dir: Optional[Union[str, Path]] = None, trt: Any = None) -> Tuple[Path, bool]:
+    """The cached engine for this ONNX/TensorRT/device/precision, built when missing.
+
+    Returns (engine path, True when it came from the cache). The engine and its sidecar JSON
+    are written atomically.
+    """
+    trt = trt or _require_tensorrt()
+    onnx_path = Path(onnx_path)
+    if not onnx_path.is_file():
+        raise InputError("model %s does not exist: export one with `meter-edge export`" % onnx_path)
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    cache.mkdir(parents=True, exist_ok=True)
+    digest = sha256_file(onnx_path)
+    device = device_name()
+    key = engine_cache_key(digest, trt.__version__, device, precision, workspace)
+    engine, sidecar = engine_paths(cache, onnx_path, key)
+    if engine.is_file() and sidecar.is_file():
+        return engine, True
+    t0 = time.perf_counter()
+    blob = build_engine(onnx_path, precision=precision, workspace=workspace, trt=trt)
+    _write_atomic(engine, blob)
+    meta = {"onnx": str(onnx_path), "onnx_sha256": digest, "tensorrt": trt.__version__, "device": device,
+            "precision": precision, "workspace_bytes": workspace, "build_s": round(time.perf_counter() - t0, 2),
+            "key": key, "built_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    _write_atomic(sidecar, (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode())
+    return engine, False
+
+
+class TensorRTRunner:
+    """A TensorRT engine behind the runner interface (``input_name``, ``output_names``, ``infer``).
+
+    Builds (or loads from the cache) an engine for ``model_path`` at ``precision`` with
+    ``workspace`` bytes, then runs it with pycuda buffers and ``execute_async_v2`` (TRT 8.x), or
+    the name-based tensor API with ``execute_async_v3`` where the bindings API is gone (TRT 10).
+    Raises BackendUnavailableError when tensorrt or pycuda is missing.
+    """
+
+    name = "tensorrt"
+
+    def __init__(self, model_path: Union[str, Path], *, precision: str = "fp16", workspace: Optional[int] = None,
+                 cache_dir: Optional[Union[str, Path]] = None, providers: Optional[Sequence[str]] = None,
+                 threads: Optional[int] = None, **_ignored: Any) -> None:
+        trt = _require_tensorrt()
+        cuda = require("pycuda.driver", "the tensorrt backend")
+        require("pycuda.autoinit", "the tensorrt backend")  # creates the CUDA context
+        self._trt, self._cuda = trt, cuda
+        ws = workspace if workspace is not None else 256 * MIB
+        self.engine_path, self.cache_hit = load_or_build_engine(model_path, precision=precision, workspace=ws,
+                                                                cache_dir=cache_dir, trt=trt)
+        runtime = trt.Runtime(trt.Logger(trt.Logger.WARNING))
+        with open(str(self.engine_path), "rb") as f:
+            self.engine = runtime.deserialize_cuda_engine(f.read())
+        if self.engine is None:
+            raise InputError("TensorRT cannot load engine %s: delete it so it is rebuilt" % self.engine_path)
+        self.context = self.engine.create_execution_context()
+        self.stream = cuda.Stream()
+        self.providers = ["TensorRT"]
+        self.precision = precision
+        self.path = Path(model_path)
+        self._io = []  # type: List[Tuple[str, bool, Tuple[int, ...], Any]]
+        if hasattr(self.engine, "num_io_tensors"):  # TRT 8.5+ name-based API
+            for i in range(self.engine.num_io_tensors):
+                n = self.engine.get_tensor_name(i)
+                is_in = self.engine.get_tensor_mode(n) == trt.TensorIOMode.INPUT
+                self._io.append((n, is_in, tuple(self.engine.get_tensor_shape(n)),
+                                 trt.nptype(self.engine.get_tensor_dtype(n))))
+        else:  # TRT 8.0-8.4 bindings API (JetPack 4.6)
+            for i in range(self.engine.num_bindings):
+                self._io.append((self.engine.get_binding_name(i), self.engine.binding_is_input(i),
+                                 tuple(self.engine.get_binding_shape(i)), trt.nptype(self.engine.get_binding_dtype(i))))
+        if any(d < 0 for _, _, shape, _ in self._io for d in shape):
+            raise UsageError("%s has a dynamic shape: export it with a fixed input size for TensorRT" % model_path)
+        self._host = [cuda.pagelocked_empty(int(np.prod(shape)), dtype) for _, _, shape, dtype in self._io]
+        self._dev = [cuda.mem_alloc(h.nbytes) for h in self._host]
+        inputs = [io for io in self._io if io[1]]
+        self.input_name = inputs[0][0]
+        self.input_shape = list(inputs[0][2])
+        self.output_names = [n for n, is_in, _, _ in self._io if not is_in]
+        if hasattr(self.context, "set_tensor_address") and not hasattr(self.context, "execute_async_v2"):
+            for (n, _, _, _), d in zip(self._io, self._dev):
+                self.context.set_tensor_address(n, int(d))
+
+    def infer(self, feed: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+        cuda = self._cuda
+        for (n, is_in, shape, dtype), h, d in zip(self._io, self._host, self._dev):
+            if is_in:
+                x = np.ascontiguousarray(feed[n], dtype=dtype)
+                if tuple(x.shape) != shape:
+                    raise InputError("input %s has shape %s, the engine takes %s" % (n, tuple(x.shape), shape))
+                np.copyto(h, x.ravel())
+                cuda.memcpy_htod_async(d, h, self.stream)
+        if hasattr(self.context, "execute_async_v2"):
+            self.context.execute_async_v2(bindings=[int(d) for d in self._dev], stream_handle=self.stream.handle)
+        else:
+            self.context.execute_async_v3(stream_handle=self.stream.handle)
+        out = {}
+        for (n, is_in, shape, dtype), h, d in zip(self._io, self._host, self._dev):
+            if not is_in:
+                cuda.memcpy_dtoh_async(h, d, self.stream)
+        self.stream.synchronize()
+        for (n, is_in, shape, dtype), h in zip(self._io, self._host):
+            if not is_in:
+                out[n] = h.reshape(shape).copy()
+        return out
+
+    def metadata(self) -> Dict[str, str]:
+        """The sidecar facts of the engine (the ONNX model card stays in the .onnx)."""
+        side = self.engine_path.with_name(self.engine_path.name + ".json")
+        try:
+            return {k: str(v) for k, v in json.loads(side.read_text()).items()}
+        except (OSError, ValueError):
+            return {}
