@@ -520,7 +520,8 @@ class KITTIDataset(DepthDataset):
                 _require_dir(path, "data folder")
                 lists = sorted(path.glob("*.txt"))
                 if len(lists) != 1:
-                    raise DataError("%s holds %d .txt file lists: pass the Eigen split list with --list" % (path, len(lists)))
+                    raise DataError("%s holds %d .txt file lists: pass the Eigen split list with --list"
+                                    % (path, len(lists)))
                 list_file = lists[0]
         super().__init__(path)
         _require_dir(self.root, "data folder")

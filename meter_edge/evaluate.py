@@ -177,12 +177,15 @@ def evaluate_model(data: Union[str, Path], format: str, *, model: Optional[Union
                    cap_m: Optional[float] = None, min_m: Optional[float] = None, limit: Optional[int] = None,
                    providers: Optional[Sequence[str]] = None, threads: Optional[int] = None,
                    device: str = "cpu", dataset_options: Optional[Dict[str, Any]] = None,
+                   input_size: Optional[Union[str, Sequence[int]]] = None,
                    progress: Optional[ProgressFn] = None) -> EvalReport:
     """Open ``data`` in ``format``, build the predictor, evaluate, attach the paper's row.
 
     Exactly one of ``model`` (an exported .onnx, torch-free) or ``weights`` (+ ``variant`` for a
-    non-official checkpoint; torch) must be given. Defaults follow the card's dataset: cap 10 m
-    (NYU) / 80 m (KITTI); crop "garg" for KITTI-format data, none otherwise.
+    non-official checkpoint; torch) must be given. ``input_size`` (torch path only) replaces
+    the card's network input size, for a checkpoint trained at another size. Defaults follow
+    the card's dataset: cap 10 m (NYU) / 80 m (KITTI); crop "garg" for KITTI-format data,
+    none otherwise.
     Raises UsageError, DataError, CheckpointError, ModelCardError, BackendUnavailableError.
     """
     if (model is None) == (weights is None):
@@ -190,6 +193,8 @@ def evaluate_model(data: Union[str, Path], format: str, *, model: Optional[Union
     fmt = get_format(format)
     ds = open_dataset(data, fmt.name, **(dataset_options or {}))
     if model is not None:
+        if input_size is not None:
+            raise UsageError("--input-size goes with --weights; an ONNX model has its input size built in")
         if variant is not None:
             raise UsageError("--variant goes with --weights; an ONNX model's card already names its variant")
         if not Path(str(model)).is_file():
@@ -197,6 +202,10 @@ def evaluate_model(data: Union[str, Path], format: str, *, model: Optional[Union
         predictor = OnnxPredictor(model, providers=providers, threads=threads)  # type: Any
     else:
         card = _card_for_torch(variant, weights, dataset, ds.dataset)
+        if input_size is not None:
+            from .sizes import parse_input_size
+
+            card = card.with_overrides(input_size=parse_input_size(input_size))
         predictor = TorchPredictor(card, variant=card.variant, weights=weights, device=device)
     card = predictor.card
     if cap_m is None:

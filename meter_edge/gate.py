@@ -38,7 +38,7 @@ class Tolerance:
     rtol: float
 
 
-DEFAULT_TOLERANCES = {"fp32": Tolerance(1e-2, 1e-3), "fp16": Tolerance(5.0, 2e-2)}  # type: Dict[str, Tolerance]
+DEFAULT_TOLERANCES = {"fp32": Tolerance(1e-2, 1e-3), "fp16": Tolerance(1.0, 1e-2)}  # type: Dict[str, Tolerance]
 
 
 def resolve_tolerance(precision: str, atol: Optional[float] = None, rtol: Optional[float] = None) -> Tolerance:
@@ -325,3 +325,145 @@ def load_io(path: Union[str, Path]) -> Tuple[List[GateCase], List[np.ndarray], D
         raise InputError("%s is not a meter-edge io file (%s): write one with `meter-edge check --save-io`"
                          % (p, str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__)) from None
     return cases, outputs, meta
+
+
+# ---------------------------------------------------------------------------------------------
+# Re-running the gate on an existing file (`meter-edge check`)
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class CheckResult:
+    """The reports of one ``check`` run; true when every report passed (see ``compared``)."""
+
+    path: Path
+    card: ModelCard
+    reports: List[GateReport]
+    saved_io: Optional[Path] = None
+    notes: List[str] = field(default_factory=list)
+
+    @property
+    def compared(self) -> bool:
+        """False when nothing was compared (``--save-io`` on a machine without torch)."""
+        return bool(self.reports)
+
+    @property
+    def passed(self) -> bool:
+        return all(r.passed for r in self.reports)
+
+    def __bool__(self) -> bool:
+        return self.passed
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {"path": str(self.path), "passed": self.passed, "compared": self.compared, "card": self.card.to_dict(),
+                "reports": [r.to_dict() for r in self.reports],
+                "saved_io": str(self.saved_io) if self.saved_io else None, "notes": list(self.notes)}
+
+
+def _reference_weights(card: ModelCard, weights: Optional[Union[str, Path]], model_path: Path) -> Path:
+    """The checkpoint file the model was exported from: ``weights`` or the card's official name;
+    its sha256 must match the card's when the card has one."""
+    from . import weights as official
+
+    if weights is None:
+        if card.checkpoint is None:
+            raise UsageError("%s was exported with random weights (its card names no checkpoint): pass --weights, "
+                             "or compare stored outputs with --load-io" % model_path)
+        if not official.is_official_name(card.checkpoint):
+            raise UsageError("%s was exported from %s, which is not an official checkpoint: pass --weights PATH"
+                             % (model_path, card.checkpoint))
+        path = official.resolve(card.checkpoint)
+    else:
+        text = str(weights)
+        if official.is_official_name(text) and not Path(text).exists():
+            path = official.resolve(text)
+        else:
+            path = Path(text).expanduser()
+            if not path.is_file():
+                raise UsageError("checkpoint %s does not exist: give the file the model was exported from" % text)
+    if card.checkpoint_sha256:
+        got = official.sha256_file(path)
+        if got != card.checkpoint_sha256:
+            raise UsageError("%s (sha256 %s...) is not the checkpoint %s was exported from (sha256 %s...): "
+                             "pass the right --weights" % (path, got[:12], model_path, card.checkpoint_sha256[:12]))
+    return path
+
+
+def _torch_reference(card: ModelCard, weights_path: Path) -> Callable[[np.ndarray], np.ndarray]:
+    from .model import create_model  # torch, imported only when the PyTorch side is wanted
+    from .onnx_export import reference_module, torch_reference_fn
+
+    return torch_reference_fn(reference_module(create_model(card.variant, weights=weights_path), card))
+
+
+def check_model(model_path: Union[str, Path], *, weights: Optional[Union[str, Path]] = None,
+                images: Sequence[Union[str, Path]] = (), seeds: Sequence[int] = (0, 1),
+                atol: Optional[float] = None, rtol: Optional[float] = None,
+                save_io_path: Optional[Union[str, Path]] = None,
+                load_io_path: Optional[Union[str, Path]] = None,
+                providers: Sequence[str] = ("cpu",)) -> CheckResult:
+    """Re-run the equivalence gate on an exported file.
+
+    Without ``load_io_path``: onnxruntime (CPU) here vs PyTorch with the checkpoint the card names
+    (or ``weights``, which must hash to the card's sha256) on seeded random inputs and ``images``;
+    ``save_io_path`` also stores the inputs and onnxruntime's outputs in an ``.npz``; where torch
+    is not installed (a device) the file is saved and the PyTorch comparison skipped (a note says
+    so; ``result.reports`` is then empty). ``providers``: onnxruntime providers for "here"
+    (default CPU; e.g. ("tensorrt",) on a Jetson to store what TensorRT computes).
+    With ``load_io_path``: the stored outputs (e.g. from a device) vs onnxruntime here on the stored
+    inputs, and, where torch and the weights are available, onnxruntime vs PyTorch as well; this
+    path needs no torch. Raises UsageError / InputError / ModelCardError / WeightsNotFoundError /
+    BackendUnavailableError with what to do; a failed comparison is a result, not an error.
+    """
+    from .deps import require
+    from .errors import BackendUnavailableError, ModelCardError
+    from .runtime.backends import OnnxRuntimeRunner, read_card
+
+    path = Path(model_path)
+    if save_io_path is not None and load_io_path is not None:
+        raise UsageError("--save-io and --load-io contradict each other: save on one machine, load on another")
+    runner = OnnxRuntimeRunner(path, providers=list(providers))
+    card = read_card(runner, str(path))
+    if card is None:
+        raise ModelCardError("%s has no meter-edge model card: check works on files from `meter-edge export`" % path)
+    tol = resolve_tolerance(card.precision, atol, rtol)
+    for img in images:
+        if not Path(img).is_file():
+            raise UsageError("image %s does not exist: pass an existing image file to --image" % img)
+    result = CheckResult(path, card, [])
+    if load_io_path is not None:
+        cases, stored, meta = load_io(load_io_path)
+        want = tuple(int(v) for v in card.input_size)
+        for name, x, _ in cases:
+            if tuple(x.shape[-2:]) != want or x.ndim != 4:
+                raise UsageError("io file %s holds inputs of shape %s but %s takes %dx%d: use the file saved "
+                                 "for this model" % (load_io_path, tuple(x.shape), path, want[0], want[1]))
+        here = [runner.infer({runner.input_name: x})[runner.output_names[0]] for _, x, _ in cases]
+        label = "stored (%s) vs onnxruntime here" % ",".join(meta.get("providers") or ["?"])
+        rep = compare_cases(cases, stored, here, tol, precision=card.precision, card=card, label=label)
+        rep.providers = list(runner.providers)
+        result.reports.append(rep)
+        try:
+            require("torch", "the PyTorch comparison")
+            ref = _torch_reference(card, _reference_weights(card, weights, path))
+        except (BackendUnavailableError, UsageError, MeterEdgeError) as exc:
+            result.notes.append("PyTorch comparison skipped: %s" % exc)
+            return result
+        rep = compare_cases(cases, here, [ref(x) for _, x, _ in cases], tol, precision=card.precision, card=card)
+        rep.providers = list(runner.providers)
+        result.reports.append(rep)
+        return result
+    cases = make_gate_inputs(card, seeds=seeds, images=images, batch=1)
+    here = [runner.infer({runner.input_name: x})[runner.output_names[0]] for _, x, _ in cases]
+    if save_io_path is not None:
+        result.saved_io = save_io(save_io_path, cases, here, card, runner.providers)
+        try:
+            require("torch", "the PyTorch comparison")
+        except BackendUnavailableError as exc:
+            result.notes.append("PyTorch comparison skipped: %s; compare on the host with --load-io" % exc)
+            return result
+    require("torch", "comparing with PyTorch (or use --load-io on a machine without torch)")
+    ref = _torch_reference(card, _reference_weights(card, weights, path))
+    rep = compare_cases(cases, here, [ref(x) for _, x, _ in cases], tol, precision=card.precision, card=card)
+    rep.providers = list(runner.providers)
+    result.reports.append(rep)
+    return result

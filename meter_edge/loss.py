@@ -51,12 +51,12 @@ def default_loss_weights(unit: str) -> LossWeights:
     return LossWeights(0.5, w, w)
 
 
-def gaussian_window(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
-    """(1, 1, size, size) normalized 2-D Gaussian (outer product of the 1-D one)."""
+def gaussian_window(size: int = 11, sigma: float = 1.5, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """(1, 1, size, size) normalized 2-D Gaussian (outer product of the 1-D one), built in float64."""
     x = torch.arange(size, dtype=torch.float64) - size // 2
     g = torch.exp(-x ** 2 / (2.0 * sigma ** 2))
     g = g / g.sum()
-    return (g[:, None] @ g[None, :]).float()[None, None]
+    return (g[:, None] @ g[None, :]).to(dtype)[None, None]
 
 
 def ssim(a: torch.Tensor, b: torch.Tensor, value_range: float, window_size: int = 11,
@@ -64,7 +64,7 @@ def ssim(a: torch.Tensor, b: torch.Tensor, value_range: float, window_size: int 
     """Mean SSIM of (B, 1, H, W) maps, Gaussian window, no padding (the window shrinks to the
     map when the map is smaller than 11 pixels), C1 = (0.01 L)^2, C2 = (0.03 L)^2."""
     size = min(window_size, a.shape[-2], a.shape[-1])
-    win = gaussian_window(size, sigma).to(a.device, a.dtype)
+    win = gaussian_window(size, sigma, a.dtype).to(a.device)
     mu_a = F.conv2d(a, win)
     mu_b = F.conv2d(b, win)
     mu_aa, mu_bb, mu_ab = mu_a * mu_a, mu_b * mu_b, mu_a * mu_b

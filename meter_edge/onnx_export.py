@@ -56,8 +56,16 @@ def check_output_path(path: Union[str, Path], overwrite: bool) -> Path:
         raise OutputError("%s exists: pass --overwrite to replace it, or choose another --output" % p)
     if not p.parent.is_dir():
         raise OutputError("folder %s does not exist: create it or choose another --output" % p.parent)
-    if not os.access(str(p.parent), os.W_OK):
-        raise OutputError("folder %s is not writable: choose another --output" % p.parent)
+    if p.is_dir():
+        raise OutputError("%s is a folder: give a file path such as %s/model.onnx" % (p, p))
+    # Probe with a real temporary file: os.access says yes to root on read-only mounts.
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".%s." % p.name, suffix=".probe", dir=str(p.parent))
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError("folder %s is not writable (%s): choose another --output"
+                          % (p.parent, exc.strerror or exc)) from None
     return p
 
 
@@ -292,9 +300,9 @@ def export_onnx(variant: str, *, dataset: str = "nyu", weights: Any = None, rand
     from .model import create_model
 
     timings = {}  # type: Dict[str, float]
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        model = create_model(v, weights=ckpt_path)
+    model = create_model(v, weights=ckpt_path)
+    if ckpt_path is None:
+        random_init_weights(model, seed)
     reference = reference_module(model, card)
     tmp = _temp_path_beside(out)
     try:
@@ -374,3 +382,30 @@ def torch_reference_fn(module):
             return module(torch.from_numpy(x)).numpy()
 
     return run
+
+
+def random_init_weights(model, seed: int = 0):
+    """Seeded He-normal weights (fan-in, ReLU gain), zero biases, for ``random_init`` exports.
+
+    PyTorch's default init shrinks the signal about 6x per layer, so an untrained METER answers
+    ~1e-9 and any gate passes on atol alone; with variance-preserving weights the output is of
+    the trained model's scale (tens to hundreds), the gate is as strict as for a checkpoint and
+    fp16 sees realistic magnitudes. Returns ``model``.
+    """
+    torch = require("torch", "exporting")
+    nn = torch.nn
+    gen = torch.Generator().manual_seed(int(seed))
+    with torch.no_grad():
+        for mod in model.modules():
+            w = getattr(mod, "weight", None)
+            if isinstance(mod, (nn.Conv2d, nn.Linear)):
+                fan_in = w[0].numel()
+            elif isinstance(mod, nn.ConvTranspose2d):
+                # each output pixel of a stride-s transposed conv sees cin * (k / s)^2 inputs
+                fan_in = w.shape[0] * w.shape[2] * w.shape[3] / float(mod.stride[0] * mod.stride[1])
+            else:
+                continue
+            w.copy_(torch.randn(w.shape, generator=gen) * (2.0 / fan_in) ** 0.5)
+            if mod.bias is not None:
+                mod.bias.zero_()
+    return model

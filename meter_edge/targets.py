@@ -19,7 +19,7 @@ from typing import Any, Dict, List, Optional, Tuple, Union
 from .errors import ProfileError
 
 if sys.version_info >= (3, 11):
-    import tomllib as _toml
+    import tomllib as _toml  # novermin (guarded: 3.11+ only)
 else:  # pragma: no cover - exercised on the device (py3.8)
     try:
         import tomli as _toml

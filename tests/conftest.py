@@ -49,3 +49,36 @@ def weights_mirror():
     yield url
     server.shutdown()
     server.server_close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Runtime / infer (issue 4): the official XXS checkpoints exported once per session.
+# ---------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="session")
+def runtime_home(tmp_path_factory):
+    """A METER_EDGE_HOME whose weights/ links to ../shared/weights (links, never copies)."""
+    home = tmp_path_factory.mktemp("runtime_home")
+    (home / "weights").mkdir()
+    for ckpt in (NYU_XXS, KITTI_XXS):
+        (home / "weights" / ckpt.name).symlink_to(ckpt)
+    return home
+
+
+@pytest.fixture(scope="session")
+def nyu_xxs_onnx(runtime_home):
+    """nyu-xxs exported through the runtime's own cache path (`infer --variant xxs` on a host)."""
+    from meter_edge.runtime.models import ensure_model
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("METER_EDGE_HOME", str(runtime_home))
+        return ensure_model("xxs", "nyu")
+
+
+@pytest.fixture(scope="session")
+def kitti_xxs_onnx(tmp_path_factory):
+    """kitti-xxs exported with the export library call (gate skipped: the runtime tests compare)."""
+    from meter_edge.onnx_export import export_onnx
+
+    out = tmp_path_factory.mktemp("kitti_model") / "kitti-xxs.onnx"
+    return export_onnx("xxs", dataset="kitti", weights=str(KITTI_XXS), output=out, gate=False).path

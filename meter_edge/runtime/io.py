@@ -30,6 +30,11 @@ VIDEO_EXTENSIONS = (".avi", ".mp4", ".mkv", ".mov", ".webm", ".m4v", ".mpg", ".m
 MAX_DEPTH_PNG_M = 65.535  # uint16 millimetres
 SAMPLE_IMAGE_NAME = "sample_room.png"
 
+# mkstemp makes 0600 files; outputs get the permissions a plain open() would give them.
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+FILE_MODE = 0o666 & ~_UMASK
+
 
 def quiet_opencv() -> None:
     """Silence OpenCV's own stderr logging: our errors are the one line a user reads."""
@@ -164,6 +169,7 @@ def temp_path_for(path: PathLike) -> Path:
         raise OutputError("cannot write in %s (%s): choose another --output-dir"
                           % (p.parent, exc.strerror or exc)) from None
     os.close(fd)
+    os.chmod(tmp, FILE_MODE)
     return Path(tmp)
 
 

@@ -168,7 +168,12 @@ def run_stream(estimator: Any, source: Iterable[SourceItem], sink: Sink, *,
                     if not _put(q_in, (key, image, None, {}), stop):
                         return
                     continue
-                x = estimator.prepare(image)
+                try:
+                    x = estimator.prepare(image)
+                except InputError as exc:  # e.g. a 2-channel image: this item fails, the stream goes on
+                    if not _put(q_in, (key, exc, None, {}), stop):
+                        return
+                    continue
                 t2 = time.perf_counter()
                 timings = {"decode": (t1 - t0) * 1e3, "preprocess": (t2 - t1) * 1e3}
                 if not _put(q_in, (key, image, x, timings), stop):

@@ -1,0 +1,101 @@
+"""Plain `torch.onnx.export` vs meter-edge's optimized export, under onnxruntime's CPU provider.
+
+Both graphs come from the same model (METER-XXS, the official NYU checkpoint from
+../shared/weights, 192x256) and are timed in one process, alternating one batch of runs of
+each, on the same inputs, after a warm-up; we report the median and percentiles of per-run
+times and the speed-up of medians. Usage:
+
+    python benchmarks/export_speed.py [--rounds 30] [--runs 10] [--threads 1] [--variant xxs]
+
+Writes benchmarks/export_speed.json and .md next to this script (``--no-write`` to skip).
+"""
+import argparse
+import json
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+SHARED = REPO.parent / "shared"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variant", default="xxs")
+    ap.add_argument("--input-size", default="192x256")
+    ap.add_argument("--rounds", type=int, default=30, help="alternations")
+    ap.add_argument("--runs", type=int, default=10, help="inferences per model per round")
+    ap.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args(argv)
+
+    import onnxruntime as ort
+    import torch
+
+    from meter_edge.onnx_export import export_onnx
+    from meter_edge.sizes import parse_input_size
+
+    size = parse_input_size(args.input_size)
+    weights = SHARED / "weights" / ("build_model_best_nyu_%s" % args.variant)
+    kw = dict(weights=str(weights)) if weights.is_file() else dict(random_init=True)
+    tmp = Path(tempfile.mkdtemp(prefix="meter_speed_"))
+    plain = export_onnx(args.variant, input_size=size, optimize=False, output=tmp / "plain.onnx", **kw)
+    fast = export_onnx(args.variant, input_size=size, optimize=True, output=tmp / "fast.onnx", **kw)
+
+    def session(path):
+        so = ort.SessionOptions()
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.intra_op_num_threads = args.threads
+        so.inter_op_num_threads = 1
+        return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+    sessions = {"plain": session(plain.path), "optimized": session(fast.path)}
+    x = np.random.default_rng(0).standard_normal((1, 3) + tuple(size), dtype=np.float32)
+    for s in sessions.values():
+        for _ in range(20):
+            s.run(None, {"image": x})
+    times = {k: [] for k in sessions}
+    for r in range(args.rounds):
+        order = list(sessions) if r % 2 == 0 else list(sessions)[::-1]
+        for k in order:
+            s = sessions[k]
+            for _ in range(args.runs):
+                t0 = time.perf_counter()
+                s.run(None, {"image": x})
+                times[k].append((time.perf_counter() - t0) * 1e3)
+
+    def stats(v):
+        q = np.percentile(v, [10, 50, 90])
+        return {"p10_ms": round(float(q[0]), 3), "median_ms": round(float(q[1]), 3),
+                "p90_ms": round(float(q[2]), 3), "mean_ms": round(statistics.fmean(v), 3), "n": len(v)}
+
+    res = {k: stats(v) for k, v in times.items()}
+    speedup = res["plain"]["median_ms"] / res["optimized"]["median_ms"]
+    out = {
+        "what": "METER-%s %dx%d, onnxruntime CPU provider, plain torch.onnx.export vs export_onnx(optimize=True)"
+                % (args.variant, size[0], size[1]),
+        "weights": weights.name if "weights" in kw else "random init",
+        "threads": args.threads, "rounds": args.rounds, "runs_per_round": args.runs,
+        "results": res, "speedup_median": round(speedup, 3),
+        "ops_plain": plain.ops, "ops_optimized": fast.ops,
+        "gate_max_abs_optimized": max(o.max_abs for o in fast.gate.outputs),
+        "onnxruntime": ort.__version__, "torch": torch.__version__, "python": platform.python_version(),
+        "machine": "%s, %s, %d cores visible" % (platform.machine(), platform.processor() or "?",
+                                                  len(__import__("os").sched_getaffinity(0))),
+        "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
+    }
+    print(json.dumps(out, indent=2))
+    if not args.no_write:
+        suffix = "" if args.threads == 1 else "_t%d" % args.threads
+        (HERE / ("export_speed%s.json" % suffix)).write_text(json.dumps(out, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

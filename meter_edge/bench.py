@@ -1,0 +1,667 @@
+"""`meter-edge bench`: latency, fps and peak memory of a METER model on a target profile.
+
+Torch-free and Python 3.8 (device runtime); only the ``torch`` backend imports torch, inside
+the measuring process, and MACs are counted with torch only where it is installed.
+
+How it measures (trtexec / Ultralytics style): ``warmup`` untimed runs, then ``runs`` timed
+single-image inferences with ``time.perf_counter()``; latency mean / p50 / p90 / p99 and
+fps = 1000 / mean latency. Pre- and post-processing are not timed (trtexec's "GPU compute"
+plus host copies). The input is a seeded standard-normal (1, 3, H, W) tensor: speed does not
+depend on the values.
+
+Why a child process: the peak RSS reported is that of a fresh ``python -m meter_edge.bench``
+process that imports only numpy, onnxruntime and meter_edge's runtime (or torch for
+``--backend torch``), so what the parent imported (torch for MACs, the CLI) does not count and
+the figure is what the same model costs on the board. The child reads VmHWM from
+/proc/self/status (``ru_maxrss`` elsewhere) after the session is created and after every run,
+and stops as soon as it is over the budget (BudgetExceededError). It does not use
+``RLIMIT_AS``: onnxruntime reserves about 4x its resident memory as address space (measured:
+VmPeak 327 MB at 81 MB VmHWM for XXS) and CUDA on a Jetson maps far more, so an address-space
+limit would fail runs that fit.
+
+Host emulation: on a machine that is not the profile's board, onnxruntime's CPU provider runs
+with intra-op threads = min(profile cores, cores available) under the profile's memory budget;
+the report says ``emulated: true`` and "host figures, not device fps". On a Jetson (detected
+from /proc/device-tree/model or /etc/nv_tegra_release) ``auto`` picks TensorRT at the profile's
+precision: native ``tensorrt`` when importable, else onnxruntime's TensorRT execution provider
+(the Python 3.8 container, where the tensorrt bindings do not exist) with its engine cache.
+"""
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from ._version import __version__
+from .errors import (BackendUnavailableError, BudgetExceededError, InputError, MeterEdgeError, OutputError,
+                     UsageError)
+from .targets import Profile, available_cores, detect_jetson, load_profile
+
+BACKEND_CHOICES = ("auto", "onnxruntime", "tensorrt", "torch")
+TRT_EP = "TensorrtExecutionProvider"
+CUDA_EP = "CUDAExecutionProvider"
+CPU_EP = "CPUExecutionProvider"
+HOST_NOTE = "host figures, not device fps"
+DEFAULT_VARIANT = "xxs"
+
+TENSORRT_MISSING = ("--backend tensorrt needs TensorRT's Python bindings (module tensorrt) and pycuda, which "
+                    "are not installed here: on a Jetson with JetPack 4.6 use the system python3.6 with "
+                    "python3-libnvinfer and `pip3 install pycuda`, or the Dockerfile.jetson image with "
+                    "`--backend onnxruntime` (its TensorRT execution provider); on this host use "
+                    "--backend onnxruntime")
+
+
+@dataclass(frozen=True)
+class BackendChoice:
+    """What will run: backend name, onnxruntime providers (empty for tensorrt/torch), and why."""
+
+    backend: str
+    providers: Tuple[str, ...]
+    reason: str
+
+
+def choose_backend(requested: str, *, on_jetson: bool, tensorrt_importable: bool,
+                   ort_providers: Sequence[str]) -> BackendChoice:
+    """Resolve ``--backend`` for this machine.
+
+    auto: on a Jetson, native TensorRT if importable, else onnxruntime with the TensorRT EP (then
+    CUDA, CPU), else CUDA; on a host, onnxruntime CPU (the emulation). onnxruntime: on a Jetson
+    every GPU provider it has, on a host CPU only. tensorrt: native TensorRT, or
+    BackendUnavailableError saying what to install. torch: PyTorch on the CPU.
+    """
+    if requested not in BACKEND_CHOICES:
+        raise UsageError("unknown backend %r: choose one of %s" % (requested, ", ".join(BACKEND_CHOICES)))
+    gpu_eps = tuple(p for p in (TRT_EP, CUDA_EP) if p in ort_providers)
+    if requested == "torch":
+        return BackendChoice("torch", (), "PyTorch on the CPU, for comparison with the authors' code")
+    if requested == "tensorrt":
+        if not tensorrt_importable:
+            raise BackendUnavailableError(TENSORRT_MISSING)
+        return BackendChoice("tensorrt", (), "native TensorRT engine")
+    if on_jetson and gpu_eps:
+        why = ("onnxruntime's TensorRT execution provider" if TRT_EP in gpu_eps else "onnxruntime CUDA provider")
+        if requested == "auto" and tensorrt_importable:
+            return BackendChoice("tensorrt", (), "Jetson detected: native TensorRT engine")
+        return BackendChoice("onnxruntime", gpu_eps + (CPU_EP,), "Jetson detected: %s" % why)
+    if requested == "auto" and on_jetson and tensorrt_importable:
+        return BackendChoice("tensorrt", (), "Jetson detected: native TensorRT engine")
+    if on_jetson:
+        return BackendChoice("onnxruntime", (CPU_EP,), "Jetson detected but neither TensorRT nor a GPU "
+                                                       "onnxruntime is installed: CPU provider")
+    return BackendChoice("onnxruntime", (CPU_EP,), "host emulation: onnxruntime CPU provider")
+
+
+def emulation_threads(profile_cores: int, cores_available: Optional[int] = None) -> int:
+    """Intra-op threads for a run: min(profile cores, cores this process may use)."""
+    avail = available_cores() if cores_available is None else cores_available
+    return max(1, min(int(profile_cores), int(avail)))
+
+
+def latency_stats(latencies_ms: Sequence[float]) -> Dict[str, float]:
+    """mean, p50, p90, p99, min, max, std of the latencies (ms), percentiles linearly interpolated."""
+    a = np.asarray(latencies_ms, dtype=np.float64)
+    if a.size == 0:
+        raise UsageError("no timed runs: pass --runs 1 or more")
+    p50, p90, p99 = np.percentile(a, [50, 90, 99])
+    return {"mean": float(a.mean()), "p50": float(p50), "p90": float(p90), "p99": float(p99),
+            "min": float(a.min()), "max": float(a.max()), "std": float(a.std())}
+
+
+@dataclass
+class BenchReport:
+    """One benchmark run. ``to_dict()`` is the JSON of `meter-edge bench --json`.
+
+    latency_ms: mean/p50/p90/p99/min/max/std over the timed runs; fps = 1000 / mean.
+    peak_rss_mb: VmHWM of the measuring process; within_budget: peak_rss_mb <= memory_budget_mb.
+    emulated: True unless this ran on the profile's own board. paper_fps: the paper's figure for
+    this board/variant/dataset at the paper's input size (PyTorch on the board's GPU), or None.
+    """
+
+    profile: str
+    device: str
+    emulated: bool
+    note: str
+    backend: str
+    backend_reason: str
+    providers: List[str]
+    precision: str
+    threads: int
+    warmup: int
+    runs: int
+    input_shape: List[int]
+    latency_ms: Dict[str, float]
+    fps: float
+    peak_rss_mb: float
+    memory_budget_mb: int
+    within_budget: bool
+    paper_fps: Optional[float]
+    model: Dict[str, Any]
+    torch_in_process: bool
+    trtexec: Optional[str] = None
+    engine: Optional[Dict[str, Any]] = None
+    nvmap_mb: Optional[float] = None
+    versions: Dict[str, Optional[str]] = field(default_factory=dict)
+    latencies_ms: List[float] = field(default_factory=list)
+
+    def to_dict(self, include_latencies: bool = False) -> Dict[str, Any]:
+        d = asdict(self)
+        if not include_latencies:
+            d.pop("latencies_ms")
+        d["fps_vs_paper"] = round(self.fps / self.paper_fps, 4) if self.paper_fps else None
+        return d
+
+
+def run_benchmark(profile: Union[str, Path, Profile] = "host", *, model: Optional[Union[str, Path]] = None,
+                  variant: Optional[str] = None, dataset: Optional[str] = None, weights: Optional[str] = None,
+                  input_size: Optional[Union[str, Sequence[int]]] = None, backend: str = "auto",
+                  precision: Optional[str] = None, runs: int = 100, warmup: int = 10,
+                  memory_budget_mb: Optional[int] = None, threads: Optional[int] = None,
+                  cache_dir: Optional[Union[str, Path]] = None, timeout_s: Optional[float] = None) -> BenchReport:
+    """Benchmark ``model`` (an exported .onnx) or ``variant``/``dataset`` on ``profile``.
+
+    With neither, the variant is "xxs" (the paper's Jetson headline model) on ``dataset`` (nyu).
+
+    Without ``model``, the variant is exported once (needs torch) into
+    ``$METER_EDGE_HOME/models/`` and reused; its weights are ``weights``, else the official
+    checkpoint when cached, else random init (speed does not depend on the values).
+    ``memory_budget_mb`` overrides the profile's budget; ``threads`` (at most the cores
+    available) overrides min(profile cores, available).
+
+    Raises UsageError (runs < 1, warmup < 0, bad combination, precision the profile or backend
+    cannot run), ProfileError, InputError (missing/unreadable model), BackendUnavailableError
+    (backend not installed: the message says what to install), BudgetExceededError (peak RSS over
+    the budget; the exception's ``report`` holds the measurement when the run finished).
+    """
+    prof = load_profile(profile)
+    runs, warmup = _check_counts(runs, warmup)
+    budget = prof.memory_budget_mb if memory_budget_mb is None else int(memory_budget_mb)
+    if budget < 1:
+        raise UsageError("memory budget must be a positive number of MB, got %d" % budget)
+    if model is not None and variant is not None:
+        raise UsageError("give either --model PATH or --variant/--dataset, not both")
+    if model is None and variant is None:
+        variant = DEFAULT_VARIANT  # the paper's Jetson headline model
+
+    device = detect_jetson()
+    on_board = bool(device) and prof.is_jetson and prof.matches_device(device)
+    ort_providers = _ort_providers()
+    from .runtime.tensorrt import tensorrt_available
+
+    choice = choose_backend(backend, on_jetson=bool(device), tensorrt_importable=tensorrt_available(),
+                            ort_providers=ort_providers)
+    prec = _choose_precision(prof, choice, precision)
+    avail = available_cores()
+    if threads is not None:
+        if threads < 1 or threads > avail:
+            raise UsageError("--threads %d is not in 1..%d (the cores available here)" % (threads, avail))
+        n_threads = int(threads)
+    else:
+        n_threads = emulation_threads(prof.cpu_cores, avail)
+
+    # The model: an ONNX file (with its card) for onnxruntime/tensorrt; a variant for torch.
+    card = None
+    path = None  # type: Optional[Path]
+    weights_label = None
+    if model is not None:
+        path = Path(model).expanduser()
+        if not path.is_file():
+            raise InputError("model %s does not exist: export one with `meter-edge export`, or pass --variant" % path)
+        card = _read_card(path)
+    if choice.backend == "torch":
+        torch_variant, torch_weights, weights_label, size = _torch_model_args(card, variant, dataset, weights,
+                                                                              input_size)
+    else:
+        torch_variant = torch_weights = None
+        if path is None:
+            path, weights_label = export_for_bench(variant, dataset or "nyu", weights=weights,
+                                                   input_size=input_size)
+            card = _read_card(path)
+        size = tuple(card.input_size) if card is not None else None
+    facts = model_facts(card, path, torch_variant, dataset, size, weights_label)
+
+    workspace = None
+    if choice.backend == "tensorrt" or TRT_EP in choice.providers:
+        from .runtime.tensorrt import workspace_bytes
+
+        workspace = workspace_bytes(budget)
+    spec = {
+        "backend": choice.backend, "providers": list(choice.providers), "model": str(path) if path else None,
+        "variant": torch_variant, "weights": torch_weights, "input_size": list(size) if size else None,
+        "precision": prec, "threads": n_threads, "runs": runs, "warmup": warmup, "budget_mb": budget,
+        "workspace": workspace, "cache_dir": str(cache_dir) if cache_dir else None, "profile_name": prof.name,
+    }
+    result = _run_child(spec, timeout_s)
+    stats = latency_stats(result["latencies_ms"])
+    variant_name = facts.get("variant")
+    ds_name = facts.get("dataset")
+    paper = None
+    if variant_name and ds_name and size is not None and _is_paper_size(ds_name, size):
+        paper = prof.paper_fps(variant_name, ds_name)
+    trtexec = None
+    if prof.is_jetson and path is not None:
+        from .runtime.tensorrt import trtexec_command, workspace_bytes
+
+        ws = workspace if workspace is not None else workspace_bytes(budget)
+        trt_prec = prec if choice.backend in ("tensorrt",) or TRT_EP in choice.providers else prof.default_precision
+        trtexec = " ".join(trtexec_command(path, precision=trt_prec, workspace=ws, tensorrt_version=prof.tensorrt,
+                                           avg_runs=runs))
+    emulated = not on_board
+    if emulated:
+        if prof.is_jetson:
+            note = ("%s: %s on %s, emulating %s (%d of its %d cores, %d MB budget); the paper's fps is PyTorch on "
+                    "the board's GPU" % (HOST_NOTE, _backend_label(choice), _host_label(device), prof.name,
+                                         n_threads, prof.cpu_cores, budget))
+        else:
+            note = "%s: %s on %s" % (HOST_NOTE, _backend_label(choice), _host_label(device))
+    else:
+        note = "measured on the device (%s) with %s" % (device, _backend_label(choice))
+    peak = float(result["peak_rss_mb"])
+    report = BenchReport(
+        profile=prof.name, device=_host_label(device), emulated=emulated, note=note, backend=choice.backend,
+        backend_reason=choice.reason, providers=list(result.get("providers") or choice.providers),
+        precision=prec, threads=n_threads, warmup=warmup, runs=runs, input_shape=list(result["input_shape"]),
+        latency_ms={k: round(v, 4) for k, v in stats.items()}, fps=round(1000.0 / stats["mean"], 2),
+        peak_rss_mb=round(peak, 1), memory_budget_mb=budget, within_budget=peak <= budget, paper_fps=paper,
+        model=facts, torch_in_process=bool(result.get("torch_imported")), trtexec=trtexec,
+        engine=result.get("engine"), nvmap_mb=result.get("nvmap_mb"), versions=result.get("versions", {}),
+        latencies_ms=[round(v, 4) for v in result["latencies_ms"]])
+    if not report.within_budget:
+        err = BudgetExceededError(_over_budget_message(peak, budget, prof.name, "the timed runs"))
+        err.report = report  # type: ignore[attr-defined]
+        raise err
+    return report
+
+
+def _check_counts(runs: int, warmup: int) -> Tuple[int, int]:
+    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+        raise UsageError("--runs must be at least 1, got %r" % (runs,))
+    if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
+        raise UsageError("--warmup must be 0 or more, got %r" % (warmup,))
+    return runs, warmup
+
+
+def _choose_precision(prof: Profile, choice: BackendChoice, precision: Optional[str]) -> str:
+    """fp32 on CPU backends; the profile's default on TensorRT. Never silently rewritten."""
+    on_trt = choice.backend == "tensorrt" or TRT_EP in choice.providers
+    if precision is None:
+        return prof.default_precision if on_trt else "fp32"
+    if precision not in prof.precisions:
+        raise UsageError("profile %s runs %s, not %s: choose --precision %s"
+                         % (prof.name, ", ".join(prof.precisions), precision, " or ".join(prof.precisions)))
+    if precision != "fp32" and not on_trt:
+        raise UsageError("--precision %s needs TensorRT (on the device); the %s backend here runs fp32: "
+                         "leave out --precision" % (precision, _backend_label(choice)))
+    return precision
+
+
+def _backend_label(choice: BackendChoice) -> str:
+    if choice.backend == "onnxruntime":
+        short = [p.replace("ExecutionProvider", "") for p in choice.providers]
+        return "onnxruntime (%s)" % ", ".join(short)
+    return {"tensorrt": "TensorRT", "torch": "PyTorch (CPU)"}.get(choice.backend, choice.backend)
+
+
+def _host_label(device: Optional[str]) -> str:
+    if device:
+        return device
+    return "host %s (%s, %d cores available)" % (platform.node() or "?", platform.machine(), available_cores())
+
+
+def _is_paper_size(dataset: str, size: Sequence[int]) -> bool:
+    from .cards import DATASETS
+
+    return dataset in DATASETS and tuple(int(v) for v in size) == tuple(DATASETS[dataset].input_size)
+
+
+def _over_budget_message(peak_mb: float, budget_mb: int, profile: str, stage: str) -> str:
+    return ("peak memory %.1f MB went over the %d MB budget of profile %s during %s: choose a smaller variant or "
+            "input size, or raise --memory-budget-mb" % (peak_mb, budget_mb, profile, stage))
+
+
+def _ort_providers() -> List[str]:
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        return []
+    return list(ort.get_available_providers())
+
+
+def _read_card(path: Path):
+    """The model card of an exported ONNX file, or None (then the input shape comes from the graph)."""
+    from .runtime.backends import OnnxRuntimeRunner, read_card
+
+    runner = OnnxRuntimeRunner(path, providers=[CPU_EP], threads=1)
+    return read_card(runner, str(path))
+
+
+def _torch_model_args(card, variant: Optional[str], dataset: Optional[str], weights: Optional[str],
+                      input_size: Any) -> Tuple[str, Optional[str], Optional[str], Tuple[int, int]]:
+    """(variant, weights, label, size) for the torch backend, from --variant or the ONNX card."""
+    from .cards import get_dataset
+    from .sizes import parse_input_size
+
+    if variant is None:
+        if card is None:
+            raise UsageError("--backend torch needs --variant (the ONNX file has no model card to read it from)")
+        variant = card.variant
+        dataset = dataset or card.dataset
+        size = tuple(card.input_size)
+        if weights is None and card.checkpoint and _official_cached(card.checkpoint):
+            weights = card.checkpoint
+    else:
+        size = None
+    ds = get_dataset(dataset or "nyu").name
+    if input_size is not None:
+        size = parse_input_size(input_size)
+    if size is None:
+        size = get_dataset(ds).input_size
+    if weights is None and variant != "test" and _official_cached("%s-%s" % (ds, variant)):
+        weights = "%s-%s" % (ds, variant)
+    if weights == "random":
+        weights = None
+    return variant, weights, weights or "random init", (int(size[0]), int(size[1]))
+
+
+def _official_cached(name: str) -> bool:
+    from . import weights as official
+
+    try:
+        return official.is_official_name(name) and official.is_cached(official.get_official(name))
+    except MeterEdgeError:
+        return False
+
+
+def models_dir() -> Path:
+    """$METER_EDGE_HOME/models: where bench keeps the ONNX files it exports for --variant."""
+    from .weights import home_dir
+
+    return home_dir() / "models"
+
+
+def export_for_bench(variant: str, dataset: str, *, weights: Optional[str] = None,
+                     input_size: Any = None) -> Tuple[Path, str]:
+    """The ONNX file for ``variant``/``dataset`` in :func:`models_dir`, exported once (needs torch).
+
+    weights: a path or official name; "random" or None-with-no-cached-checkpoint = random init.
+    Returns (path, weights label). Raises BackendUnavailableError when torch is missing (export
+    on a host and pass --model on the device).
+    """
+    from .cards import get_dataset
+    from .sizes import parse_input_size
+    from .variants import get_variant
+
+    v = get_variant(variant).name
+    ds = get_dataset(dataset).name
+    size = parse_input_size(input_size) if input_size is not None else get_dataset(ds).input_size
+    random_init = weights == "random" or (weights is None and not (v != "test" and _official_cached("%s-%s" % (ds, v))))
+    if random_init:
+        label, tag, w = "random init", "random", None
+    elif weights is None:
+        label = tag = "%s-%s" % (ds, v)
+        w = label
+    else:
+        w = weights
+        if Path(str(weights)).expanduser().is_file():
+            from .weights import sha256_file
+
+            label, tag = str(weights), "w" + sha256_file(Path(str(weights)).expanduser())[:12]
+        else:
+            label = tag = str(weights)
+    out_dir = models_dir()
+    out = out_dir / ("meter_%s_%s_%dx%d_fp32_%s.onnx" % (v, ds, size[0], size[1], tag))
+    if out.is_file():
+        return out, label
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is None:
+        raise BackendUnavailableError("benchmarking --variant %s exports it first, which needs torch: export on a "
+                                      "host (`meter-edge export`) and pass --model FILE.onnx here" % v)
+    from .onnx_export import export_onnx
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    result = export_onnx(v, dataset=ds, weights=w, random_init=random_init, input_size=size, output=out,
+                         overwrite=False)
+    return Path(result.path), label
+
+
+def model_facts(card, path: Optional[Path], variant: Optional[str], dataset: Optional[str],
+                size: Optional[Sequence[int]], weights_label: Optional[str]) -> Dict[str, Any]:
+    """Model size, parameters and MACs for the report.
+
+    Parameters and MACs are counted with meter_edge.macs (a forward pass, needs torch) when torch
+    is installed; without torch (a device) parameters come from the variant table and MACs from
+    the paper's table at the paper's input size, else None. ``macs_source`` says which.
+    """
+    variant = variant or (card.variant if card is not None else None)
+    dataset = dataset or (card.dataset if card is not None else None)
+    out = {"path": str(path) if path else None, "bytes": path.stat().st_size if path else None,
+           "variant": variant, "dataset": dataset, "input_size": list(size) if size else None,
+           "weights": weights_label or (card.checkpoint if card is not None and card.checkpoint else None),
+           "params": None, "macs_g": None, "macs_paper_g": None, "macs_source": None}
+    if variant is None or size is None:
+        return out
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is not None:
+        from .macs import count_macs
+        from .model import count_trainable_params, create_model
+
+        net = create_model(variant)
+        rep = count_macs(net, size)
+        out.update(params=count_trainable_params(net), macs_g=round(rep.macs / 1e9, 4),
+                   macs_paper_g=round(rep.macs_paper / 1e9, 4), macs_source="counted (meter_edge.macs)")
+        return out
+    from .variants import VARIANTS
+
+    if variant in VARIANTS:
+        out["params"] = VARIANTS[variant].params
+    if dataset and _is_paper_size(dataset, size):
+        from .info import PAPER_MACS_G
+
+        if variant in PAPER_MACS_G.get(dataset, {}):
+            out.update(macs_paper_g=PAPER_MACS_G[dataset][variant], macs_source="paper table (torch not installed)")
+    return out
+
+
+def _child_env() -> Dict[str, str]:
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
+def _run_child(spec: Dict[str, Any], timeout_s: Optional[float]) -> Dict[str, Any]:
+    """Run the measurement in a fresh interpreter; map its error back to the same MeterEdgeError."""
+    fd, result_path = tempfile.mkstemp(prefix="meter-edge-bench-", suffix=".json")
+    os.close(fd)
+    spec = dict(spec, result_path=result_path)
+    try:
+        try:
+            proc = subprocess.run([sys.executable, "-m", "meter_edge.bench"], input=json.dumps(spec).encode(),
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_child_env(),
+                                  timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise UsageError("the benchmark did not finish within %s s: use fewer --runs" % timeout_s) from None
+        try:
+            with open(result_path) as f:
+                text = f.read()
+            result = json.loads(text) if text.strip() else None
+        except (OSError, ValueError):
+            result = None
+    finally:
+        if os.path.exists(result_path):
+            os.unlink(result_path)
+    if result is None:
+        tail = proc.stderr.decode("utf-8", "replace").strip().splitlines()
+        if proc.returncode < 0 and -proc.returncode == 9:
+            raise BudgetExceededError("the benchmark process was killed (SIGKILL, usually out of memory): choose a "
+                                      "smaller variant or free memory on the device")
+        raise MeterEdgeError("the benchmark process failed (exit %s): %s" % (
+            proc.returncode, tail[-1][:300] if tail else "no message"))
+    if "error" in result:
+        import meter_edge.errors as errors_mod
+
+        cls = getattr(errors_mod, result["error"], MeterEdgeError)
+        if not (isinstance(cls, type) and issubclass(cls, MeterEdgeError)):
+            cls = MeterEdgeError
+        raise cls(result["message"])
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# The measuring process (python -m meter_edge.bench, spec as JSON on stdin).
+
+
+def read_peak_rss_mb() -> float:
+    """This process's peak resident set (VmHWM) in MB; ru_maxrss where /proc is absent."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return kb / (1024.0 * 1024.0) if sys.platform == "darwin" else kb / 1024.0
+
+
+def read_nvmap_mb() -> Optional[float]:
+    """NvMapMemUsed of /proc/meminfo (GPU allocations on a Jetson, jetson.md [76]) or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("NvMapMemUsed:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
+class _TorchRunner:
+    """PyTorch METER behind the runner interface (imports torch: only in the measuring process)."""
+
+    def __init__(self, variant: str, weights: Optional[str], threads: int) -> None:
+        from .deps import require
+
+        torch = require("torch", "--backend torch")
+        torch.set_num_threads(int(threads))
+        from .model import create_model
+
+        self._torch = torch
+        self.model = create_model(variant, weights=weights)
+        self.input_name = "image"
+        self.output_names = ["depth"]
+        self.providers = ["torch-cpu"]
+
+    def infer(self, feed: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+        with self._torch.inference_mode():
+            out = self.model(self._torch.from_numpy(feed[self.input_name]))
+        return {"depth": out.numpy()}
+
+
+def _measure(spec: Dict[str, Any]) -> Dict[str, Any]:
+    budget = float(spec["budget_mb"])
+
+    def check(stage: str) -> None:
+        peak = read_peak_rss_mb()
+        if peak > budget:
+            raise BudgetExceededError(_over_budget_message(peak, int(budget), spec["profile_name"], stage))
+
+    nvmap0 = read_nvmap_mb()
+    engine = None
+    backend = spec["backend"]
+    if backend == "torch":
+        runner = _TorchRunner(spec["variant"], spec.get("weights"), spec["threads"])
+        shape = [1, 3] + [int(v) for v in spec["input_size"]]
+    elif backend == "tensorrt":
+        from .runtime.tensorrt import TensorRTRunner
+
+        runner = TensorRTRunner(spec["model"], precision=spec["precision"], workspace=spec["workspace"],
+                                cache_dir=spec.get("cache_dir"))
+        shape = list(runner.input_shape)
+        engine = {"path": str(runner.engine_path), "cache_hit": runner.cache_hit}
+    else:
+        from .runtime.backends import OnnxRuntimeRunner
+
+        options = {}
+        if TRT_EP in spec["providers"]:
+            from .runtime.tensorrt import ort_tensorrt_provider_options
+
+            options[TRT_EP] = ort_tensorrt_provider_options(
+                spec["precision"], spec["workspace"],
+                Path(spec["cache_dir"]) / "ort-trt" if spec.get("cache_dir") else None)
+            Path(options[TRT_EP]["trt_engine_cache_path"]).mkdir(parents=True, exist_ok=True)
+            engine = {"path": options[TRT_EP]["trt_engine_cache_path"], "cache_hit": None}
+        runner = OnnxRuntimeRunner(spec["model"], providers=spec["providers"], threads=spec["threads"],
+                                   provider_options=options)
+        shape = [int(d) if isinstance(d, int) else 1 for d in runner.input_shape]
+    check("model loading")
+    x = np.random.default_rng(0).standard_normal(shape).astype(np.float32)
+    feed = {runner.input_name: x}
+    for _ in range(int(spec["warmup"])):
+        runner.infer(feed)
+        check("warm-up")
+    lat = []  # type: List[float]
+    clock = time.perf_counter
+    for _ in range(int(spec["runs"])):
+        t0 = clock()
+        runner.infer(feed)
+        lat.append((clock() - t0) * 1e3)
+        check("the timed runs")  # outside the timed span
+    nvmap1 = read_nvmap_mb()
+    versions = {"python": platform.python_version(), "meter_edge": __version__,
+                "numpy": np.__version__}  # type: Dict[str, Optional[str]]
+    for mod in ("onnxruntime", "tensorrt", "torch"):
+        if mod in sys.modules:
+            versions[mod] = getattr(sys.modules[mod], "__version__", None)
+    return {"latencies_ms": lat, "peak_rss_mb": read_peak_rss_mb(), "input_shape": shape,
+            "providers": list(getattr(runner, "providers", [])), "torch_imported": "torch" in sys.modules,
+            "engine": engine, "versions": versions,
+            "nvmap_mb": (nvmap1 - nvmap0) if nvmap0 is not None and nvmap1 is not None else None}
+
+
+def _child_main() -> int:
+    spec = json.loads(sys.stdin.read())
+    try:
+        result = _measure(spec)
+    except MeterEdgeError as exc:
+        result = {"error": type(exc).__name__, "message": str(exc)}
+    except MemoryError:
+        result = {"error": "BudgetExceededError",
+                  "message": "the benchmark ran out of memory: choose a smaller variant or input size"}
+    except Exception as exc:  # report it as one line; the parent turns it into a MeterEdgeError
+        first = (str(exc).strip().splitlines() or [""])[0][:300]
+        result = {"error": "MeterEdgeError", "message": "benchmark failed: %s: %s" % (type(exc).__name__, first)}
+    with open(spec["result_path"], "w") as f:
+        json.dump(result, f)
+    return 0
+
+
+def write_report(report: BenchReport, path: Union[str, Path]) -> Path:
+    """Write the report JSON to ``path`` atomically (temp file in the same folder, then rename)."""
+    p = Path(path).expanduser()
+    if not p.parent.is_dir():
+        raise OutputError("folder %s does not exist: create it or choose another --output" % p.parent)
+    fd, tmp = tempfile.mkstemp(prefix=".%s." % p.name, suffix=".part", dir=str(p.parent))
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(json.dumps(report.to_dict(include_latencies=True), indent=2) + "\n")
+        os.replace(tmp, str(p))
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return p
+
+
+if __name__ == "__main__":
+    sys.exit(_child_main())

@@ -1,0 +1,113 @@
+"""`meter-edge bench`: latency, fps and peak memory on a target profile. Torch-free at import."""
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .. import bench as b
+from . import _common as c
+
+HELP = """Benchmark a METER model the way trtexec reports it: warm-up, timed single-image runs,
+latency mean/p50/p90/p99, fps = 1000/mean, the process's peak memory against the profile's
+budget, and the paper's fps for the same board, variant and dataset.
+
+On a host this emulates the board: onnxruntime CPU with min(profile cores, cores here) threads,
+held to the profile's memory budget. These are host figures, not device fps. On a Jetson
+(detected) `--backend auto` uses TensorRT at the profile's precision.
+
+Without --model, --variant (default xxs, the paper's headline model) is exported once into $METER_EDGE_HOME/models (needs torch),
+with the official checkpoint when cached, else random init (speed does not depend on it).
+
+Examples:
+
+  meter-edge bench --profile jetson-nano
+
+  meter-edge bench --profile jetson-nano --model export/meter_xxs_nyu_192x256_fp32.onnx
+
+  meter-edge bench --profile jetson-nano --variant xxs --dataset nyu --json
+
+  meter-edge bench --profile ./my-board.toml --model m.onnx --backend torch --runs 50
+
+  meter-edge bench --profile jetson-nano --model m.onnx --memory-budget-mb 150 --output bench.json
+"""
+
+
+
+
+def register(app: typer.Typer) -> None:
+    from enum import Enum
+
+    BackendChoice = Enum("BackendChoice", {n: n for n in b.BACKEND_CHOICES}, type=str)
+
+    @c.command(app, "bench", help=HELP)
+    def bench(
+        profile: Optional[str] = typer.Option(None, "--profile", "-p",
+                                              help="Target: a name (see `profiles list`) or a .toml path. "
+                                                   "Default: the detected Jetson's profile, else host."),
+        model: Optional[Path] = typer.Option(None, "--model", "-m", help="An exported .onnx file."),
+        variant: Optional[c.Variant] = typer.Option(None, "--variant", "-v", help="Export and bench this variant."),
+        dataset: Optional[c.Dataset] = typer.Option(None, "--dataset", "-d",
+                                                    help="Input size and card of --variant (default nyu)."),
+        weights: Optional[str] = typer.Option(None, "--weights",
+                                              help="Checkpoint for --variant: path, official name, or 'random'."),
+        input_size: Optional[str] = typer.Option(None, "--input-size", help="HxW for --variant, e.g. 192x256."),
+        backend: BackendChoice = typer.Option("auto", "--backend", "-b", help="Inference backend."),
+        precision: Optional[str] = typer.Option(None, "--precision",
+                                                help="fp32 or fp16 (TensorRT only); default: the profile's on "
+                                                     "TensorRT, fp32 on CPU."),
+        runs: int = typer.Option(100, "--runs", "-n", help="Timed runs (at least 1)."),
+        warmup: int = typer.Option(10, "--warmup", help="Untimed warm-up runs."),
+        memory_budget_mb: Optional[int] = typer.Option(None, "--memory-budget-mb",
+                                                       help="Override the profile's memory budget (MB)."),
+        threads: Optional[int] = typer.Option(None, "--threads",
+                                              help="Override min(profile cores, cores available)."),
+        as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+        output: Optional[Path] = typer.Option(None, "--output", "-o", help="Also write the JSON report here."),
+    ) -> None:
+        if output is not None and not output.expanduser().parent.is_dir():
+            raise c.fail("folder %s does not exist: create it or choose another --output" % output.parent)
+        if profile is None:
+            from ..targets import default_profile_name
+
+            profile = default_profile_name()
+        report = b.run_benchmark(profile, model=model, variant=c.enum_value(variant) if variant else None,
+                                 dataset=c.enum_value(dataset) if dataset else None, weights=weights,
+                                 input_size=input_size, backend=c.enum_value(backend), precision=precision,
+                                 runs=runs, warmup=warmup, memory_budget_mb=memory_budget_mb, threads=threads)
+        if output is not None:
+            b.write_report(report, output)
+        if as_json:
+            c.print_json(report.to_dict())
+            return
+        _print_human(report, output)
+
+
+def _print_human(r: "b.BenchReport", output: Optional[Path]) -> None:
+    m = r.model
+    lat = r.latency_ms
+    title = "METER-%s (%s)" % (m["variant"], m["dataset"]) if m.get("variant") else Path(m["path"] or "?").name
+    typer.echo("%s on profile %s%s" % (title, r.profile, "  [EMULATED: %s]" % b.HOST_NOTE if r.emulated else ""))
+    typer.echo("  %s" % r.note)
+    typer.echo("  backend          %s  providers %s  precision %s  threads %d" % (
+        r.backend, ", ".join(r.providers) or "-", r.precision, r.threads))
+    typer.echo("  input            %s, warm-up %d, runs %d" % ("x".join(str(d) for d in r.input_shape),
+                                                           r.warmup, r.runs))
+    typer.echo("  latency (ms)     mean %.2f  p50 %.2f  p90 %.2f  p99 %.2f  (min %.2f, max %.2f)" % (
+        lat["mean"], lat["p50"], lat["p90"], lat["p99"], lat["min"], lat["max"]))
+    typer.echo("  fps              %.1f (1000 / mean)%s" % (r.fps, "" if not r.paper_fps else
+                                                        "   paper on %s: %.1f fps (PyTorch, board GPU)" % (
+                                                            r.profile, r.paper_fps)))
+    typer.echo("  peak memory      %.1f MB of %d MB budget: %s%s" % (
+        r.peak_rss_mb, r.memory_budget_mb, "within budget" if r.within_budget else "OVER BUDGET",
+        "" if r.nvmap_mb is None else " (+%.1f MB nvmap/GPU)" % r.nvmap_mb))
+    size = "%.2f MB" % (m["bytes"] / 1e6) if m.get("bytes") else "-"
+    params = format(m["params"], ",") if m.get("params") else "-"
+    macs = ("%.3f G (paper convention %.3f G)" % (m["macs_g"], m["macs_paper_g"]) if m.get("macs_g") else
+            "%.3f G (paper)" % m["macs_paper_g"] if m.get("macs_paper_g") else "-")
+    typer.echo("  model            %s, %s params, MACs %s, weights %s" % (size, params, macs, m.get("weights") or "-"))
+    if m.get("path"):
+        typer.echo("  file             %s" % m["path"])
+    if r.trtexec:
+        typer.echo("  trtexec          %s" % r.trtexec)
+    if output is not None:
+        typer.echo("  report           %s" % output)

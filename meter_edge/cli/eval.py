@@ -1,0 +1,115 @@
+"""`meter-edge eval`: the paper's metrics on an RGB-D dataset, beside the paper's row.
+
+Torch-free at import; with ``--model x.onnx`` it never imports torch (the device runtime).
+"""
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from ..datasets import FORMAT_NAMES
+from ..metrics import CROP_NAMES
+from . import _common as c
+
+Format = Enum("Format", {n: n for n in FORMAT_NAMES}, type=str)
+Crop = Enum("Crop", {n: n for n in CROP_NAMES}, type=str)
+
+HELP = (
+    "Evaluate a METER model on RGB-D data with the paper's metrics (RMSE m, REL, delta1..3, RMSE "
+    "log, log10), per image over valid ground truth in (min, cap], mean over images.\n\n"
+    "The model is an exported ONNX file (--model; torch-free runtime) or a checkpoint (--variant "
+    "--weights; PyTorch). Defaults: cap 10 m (NYU card) / 80 m (KITTI card), crop \"garg\" for "
+    "--format kitti and none otherwise, no median scaling.\n\n"
+    "Examples:\n\n"
+    "  meter-edge eval --data ../shared/data/rgbd/icl_livingroom1 --format icl --variant xxs --weights nyu-xxs\n\n"
+    "  meter-edge eval --data icl_livingroom1 --format icl --model meter_xxs_nyu.onnx --median-scaling --json\n\n"
+    "  meter-edge eval --data kitti_raw --format kitti --list eigen_test_files_with_gt.txt --model kitti.onnx\n\n"
+    "  meter-edge eval --data scans --format folder --depth-scale 1000 --model m.onnx --per-image rows.csv\n"
+)
+
+ROWS = (("rmse_m", "RMSE (m)"), ("rel", "REL"), ("delta1", "delta1"), ("delta2", "delta2"),
+        ("delta3", "delta3"), ("rmse_log", "RMSE log"), ("log10", "log10"), ("sq_rel", "Sq REL"))
+
+
+def register(app: typer.Typer) -> None:
+    @c.command(app, "eval", help=HELP)
+    def eval_(
+        data: Path = typer.Option(..., "--data", help="Dataset folder (or list file for kitti / nyu-csv / nyu-mat)."),
+        format: Format = typer.Option(..., "--format", "-f", help="Dataset format."),
+        model: Optional[Path] = typer.Option(None, "--model", "-m", help="Exported .onnx (torch-free runtime)."),
+        variant: Optional[c.Variant] = typer.Option(None, "--variant", "-v", help="With --weights: model size."),
+        weights: Optional[str] = typer.Option(None, "--weights", "-w",
+                                              help="Checkpoint path or official name (nyu-xxs); uses PyTorch."),
+        dataset: Optional[c.Dataset] = typer.Option(None, "--dataset", "-d",
+                                                    help="Card for --weights that are not official (nyu|kitti)."),
+        input_size: Optional[str] = typer.Option(None, "--input-size", help="--weights only: network input HxW "
+                                                 "(default: the card's, 192x256 NYU, 192x636 KITTI)."),
+        median_scaling: bool = typer.Option(False, "--median-scaling", help="Scale each prediction by "
+                                            "median(gt) / median(pred) first."),
+        crop: Optional[Crop] = typer.Option(None, "--crop",
+                                            help="Evaluation crop (default: garg for kitti, else none)."),
+        cap: Optional[float] = typer.Option(None, "--cap", help="Depth cap in metres (default: card's, 10 or 80)."),
+        min_depth: Optional[float] = typer.Option(None, "--min-depth", help="Minimum depth in metres (default 0.001)."),
+        limit: Optional[int] = typer.Option(None, "--limit", help="Evaluate only the first N images."),
+        depth_scale: Optional[float] = typer.Option(None, "--depth-scale",
+                                                    help="Stored depth value per metre (folder/icl/redwood/tum)."),
+        list_file: Optional[Path] = typer.Option(None, "--list", help="kitti: the Eigen split file list."),
+        depth_root: Optional[Path] = typer.Option(None, "--depth-root", help="kitti: ground-truth root folder."),
+        per_image: Optional[Path] = typer.Option(None, "--per-image", help="Write per-image rows (.csv or .json)."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --per-image file."),
+        providers: Optional[List[str]] = typer.Option(None, "--provider", help="ONNX Runtime provider (repeatable)."),
+        threads: Optional[int] = typer.Option(None, "--threads", help="ONNX Runtime intra-op threads."),
+        device: str = typer.Option("cpu", "--device", help="--weights only: cpu or cuda."),
+        as_json: bool = typer.Option(False, "--json", help="Machine-readable output (with per-image rows)."),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    ) -> None:
+        from ..evaluate import evaluate_model, write_per_image
+
+        if per_image is not None and per_image.exists() and not overwrite:
+            raise c.fail("%s exists: choose another --per-image path or pass --overwrite" % per_image)
+        options = {"depth_scale": depth_scale, "list_file": list_file, "depth_root": depth_root}
+        kwargs = dict(model=model, variant=c.enum_value(variant), weights=weights, dataset=c.enum_value(dataset),
+                      median_scaling=median_scaling, crop=c.enum_value(crop), cap_m=cap, min_m=min_depth,
+                      limit=limit, providers=providers or None, threads=threads, device=device,
+                      dataset_options=options, input_size=input_size)
+        if quiet or as_json or not sys.stderr.isatty():
+            report = evaluate_model(data, c.enum_value(format), **kwargs)
+        else:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+            with Progress("eval", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                          console=Console(stderr=True), transient=True) as bar:
+                task = bar.add_task("eval", total=None)
+                report = evaluate_model(data, c.enum_value(format),
+                                        progress=lambda done, total: bar.update(task, completed=done, total=total),
+                                        **kwargs)
+        if per_image is not None:
+            write_per_image(report, per_image, overwrite=overwrite)
+        if as_json:
+            c.print_json(report.to_dict())
+            return
+        print_report(report)
+        if per_image is not None:
+            typer.echo("per-image rows: %s" % per_image)
+
+
+def print_report(report) -> None:
+    m, p = report.model, report.protocol
+    typer.echo("METER-%s (%s card, %s: %s)" % (m["variant"], m["dataset"], m["runtime"], m["source"]))
+    typer.echo("data: %s (%s), %d images evaluated%s" % (
+        p["data"], p["format"], report.evaluated, ", %d skipped (no valid depth)" % report.skipped
+        if report.skipped else ""))
+    typer.echo("protocol: cap %g m, min %g m, crop %s, %s, mean of per-image metrics" % (
+        p["cap_m"], p["min_m"], p["crop"], "median scaling" if p["median_scaling"] else "no median scaling"))
+    typer.echo("")
+    head = "paper (%s)" % report.paper_test_set if report.paper else ""
+    typer.echo("%-10s %10s   %s" % ("metric", "this run", head))
+    for key, label in ROWS:
+        ref = report.paper.get(key) if report.paper else None
+        typer.echo("%-10s %10.4f   %s" % (label, report.mean[key], "%.3f" % ref if ref is not None else ""))
+    if report.paper:
+        typer.echo("")
+        typer.echo("note: the paper's row is on its own test set; compare like with like.")

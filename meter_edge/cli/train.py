@@ -1,0 +1,127 @@
+"""`meter-edge train`: the paper's training recipe; under torchrun, DDP."""
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ..datasets import FORMAT_NAMES
+from . import _common as c
+
+Format = Enum("Format", {n: n for n in FORMAT_NAMES}, type=str)
+Device = Enum("Device", {"cpu": "cpu", "cuda": "cuda"}, type=str)
+
+HELP = (
+    "Train or fine-tune METER with the paper's recipe: AdamW (0.9/0.999, wd 0.01), lr x0.1 every 20 "
+    "epochs, the balanced loss, the default + shifting-strategy augmentation, validation with the "
+    "paper's metrics every epoch.\n\n"
+    "The best epoch (lowest validation RMSE) is kept at --output as a plain state dict in the "
+    "official layout (loads in every meter-edge command and the authors' code); OUTPUT.resume holds "
+    "the optimizer state for --resume; OUTPUT.log.jsonl one JSON line per epoch. --batch-size is the"
+    " global batch; several GPUs or CPU processes: run under torchrun.\n\n"
+    "Examples:\n\n"
+    "  meter-edge train --data nyu_data/data/nyu2_train.csv --format nyu-csv --variant xxs --output xxs.pt\n\n"
+    "  meter-edge train --data my_robot --format folder --variant xxs --weights nyu-xxs --epochs 10 "
+    "--batch-size 16 --lr 1e-4 --output robot_xxs.pt\n\n"
+    "  meter-edge train --data my_robot --format folder --variant xxs --output robot_xxs.pt --epochs 20 --resume\n\n"
+    "  torchrun --nproc_per_node 2 -m meter_edge train --data my_robot --format folder --variant xxs --output x.pt\n"
+)
+
+
+def register(app: typer.Typer) -> None:
+    @c.command(app, "train", help=HELP)
+    def train_(
+        data: Path = typer.Option(..., "--data", help="Training data folder (or list/CSV file)."),
+        format: Format = typer.Option(..., "--format", "-f", help="Dataset format."),
+        variant: c.Variant = typer.Option(..., "--variant", "-v", help="Model size."),
+        dataset: Optional[c.Dataset] = typer.Option(None, "--dataset", "-d", help="Card: nyu (cm, standardized "
+                                                    "input) or kitti (dm, x/255); default from --format."),
+        epochs: int = typer.Option(60, "--epochs", help="Epochs (the paper: 60)."),
+        batch_size: int = typer.Option(128, "--batch-size", "-b", help="Global batch size (the paper: 128)."),
+        lr: float = typer.Option(1e-3, "--lr", help="Initial learning rate (the paper: 1e-3)."),
+        lr_step: int = typer.Option(20, "--lr-step", help="Multiply the lr by 0.1 every N epochs."),
+        weights: Optional[str] = typer.Option(None, "--weights", "-w", help="Initial weights: path or official name."),
+        output: Optional[Path] = typer.Option(None, "--output", "-o",
+                                              help="Best checkpoint (default meter_<variant>_<dataset>.pt)."),
+        resume: bool = typer.Option(False, "--resume", help="Continue from OUTPUT.resume."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Start over even if OUTPUT exists."),
+        device: Device = typer.Option("cpu", "--device", help="cpu or cuda."),
+        input_size: Optional[str] = typer.Option(None, "--input-size", help="HxW (default: the card's, 192x256 "
+                                                 "NYU, 192x636 KITTI)."),
+        val_data: Optional[Path] = typer.Option(None, "--val-data", help="Separate validation data."),
+        val_format: Optional[Format] = typer.Option(None, "--val-format", help="Format of --val-data."),
+        val_fraction: float = typer.Option(0.1, "--val-fraction", help="Hold out this fraction when there is no "
+                                           "--val-data (0: validate on the training pairs)."),
+        no_augment: bool = typer.Option(False, "--no-augment", help="Turn augmentation off."),
+        workers: int = typer.Option(0, "--workers", help="Data loader worker processes."),
+        seed: int = typer.Option(0, "--seed", help="Seed of init, shuffling and augmentation."),
+        log: Optional[Path] = typer.Option(None, "--log", help="JSON-lines log (default OUTPUT.log.jsonl)."),
+        depth_scale: Optional[float] = typer.Option(None, "--depth-scale",
+                                                    help="Stored depth value per metre (folder/icl/redwood/tum)."),
+        list_file: Optional[Path] = typer.Option(None, "--list", help="kitti: the Eigen split file list."),
+        as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress output."),
+    ) -> None:
+        from ..sizes import parse_input_size
+        from ..train import TrainConfig, train
+
+        fmt = c.enum_value(format)
+        ds_name = c.enum_value(dataset) or ("kitti" if fmt == "kitti" else "nyu")
+        out = output or Path("meter_%s_%s.pt" % (c.enum_value(variant), ds_name))
+        cfg = TrainConfig(
+            data=str(data), format=fmt, variant=c.enum_value(variant), output=str(out),
+            dataset=c.enum_value(dataset), epochs=epochs, batch_size=batch_size, lr=lr, lr_step_epochs=lr_step,
+            weights=weights, resume=resume, overwrite=overwrite, device=c.enum_value(device),
+            input_size=parse_input_size(input_size) if input_size else None,
+            val_data=str(val_data) if val_data else None, val_format=c.enum_value(val_format),
+            val_fraction=val_fraction, augment=not no_augment, workers=workers, seed=seed,
+            log=str(log) if log else None,
+            dataset_options={k: v for k, v in (("depth_scale", depth_scale), ("list_file", list_file))
+                             if v is not None})
+        show = not quiet and not as_json
+        if show and sys.stderr.isatty():
+            result = _train_with_bar(cfg, train)
+        else:
+            result = train(cfg, on_epoch=_print_epoch if show else None)
+        if result.rank != 0:  # under torchrun only rank 0 reports
+            return
+        summary = {"output": str(result.output), "best_epoch": result.best_epoch,
+                   "best_val_rmse_m": result.best_metric, "epochs_run": result.epochs_run,
+                   "resume": str(result.resume_path), "log": str(result.log_path)}
+        if as_json:
+            c.print_json(summary)
+            return
+        typer.echo("best epoch %d: val RMSE %.4f m -> %s" % (result.best_epoch, result.best_metric, result.output))
+        typer.echo("resume file %s, log %s" % (result.resume_path, result.log_path))
+
+
+def _print_epoch(r) -> None:
+    t, v = r["train"], r["val"]
+    sys.stderr.write("epoch %d  lr %.2e  loss %.3f (depth %.3f grad %.3f norm %.3f ssim %.3f)  val RMSE %.4f m "
+                     "REL %.4f d1 %.4f%s\n" % (r["epoch"], r["lr"], t["loss"], t["depth"], t["grad"], t["norm"],
+                                               t["ssim"], v["rmse_m"], v["rel"], v["delta1"],
+                                               "  *best" if r["best"] else ""))
+    sys.stderr.flush()
+
+
+def _train_with_bar(cfg, train):
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    console = Console(stderr=True)
+    with Progress(TextColumn("epoch {task.fields[epoch]}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[terms]}"), TimeElapsedColumn(), console=console) as bar:
+        task = bar.add_task("train", total=None, epoch="-", terms="")
+
+        def on_step(s):
+            bar.update(task, completed=s["step"], total=s["steps"], epoch="%d/%d" % (s["epoch"], s["epochs"]),
+                       terms="loss %.2f depth %.2f grad %.2f norm %.2f ssim %.2f"
+                             % (s["loss"], s["depth"], s["grad"], s["norm"], s["ssim"]))
+
+        def on_epoch(r):
+            bar.console.print("epoch %d  loss %.3f  val RMSE %.4f m  REL %.4f  d1 %.4f%s" % (
+                r["epoch"], r["train"]["loss"], r["val"]["rmse_m"], r["val"]["rel"], r["val"]["delta1"],
+                "  *best" if r["best"] else ""))
+
+        return train(cfg, on_step=on_step, on_epoch=on_epoch)

@@ -1,0 +1,173 @@
+"""Export-only rewrites of METER into an equivalent form that ONNX Runtime runs faster.
+
+``meter_edge.model`` stays the reference (it matches the authors' checkpoints); this module
+builds, from a loaded METER, modules that compute the same function with a graph layout that
+needs no Transpose nodes around the transformer:
+
+* The 2x2 unfold + conv2 (1x1 conv, BN, ReLU) becomes ONE 2x2 stride-2 conv whose 4*dim output
+  channels are the four patch offsets: (B, C, 2h, 2w) -> (B, 4*dim, h, w) == (B, 4, dim, N).
+  A Transpose of the last two axes gives (B, 4, N, dim); onnxruntime's 6-D unfold permute
+  with an inner axis of 2 is its slowest Transpose.
+* conv3 (1x1 conv, BN, ReLU) runs as a Linear on the tokens (C < dim: fewer values to move),
+  then (B, 4, N, C) -> (B, C, 4, N) and DepthToSpace (CRD) fold the patches back.
+* ``attention="per_head"`` also removes the head split/merge permutes (q, k, v from one
+  broadcast MatMul with per-head weights, the output projection summed over heads). Measured
+  on onnxruntime 1.32 CPU it is no faster than the reference attention (its broadcast MatMuls
+  cost what the permutes saved), so the default keeps the reference Attention module.
+
+Measured alternatives that lost (benchmarks/export_speed.md): a fully channel-first
+transformer (W @ x MatMuls, LayerNorm over axis 2: no Gemm/LayerNorm fusion in onnxruntime)
+and a 2x2 stride-2 ConvTranspose for the fold (4x the MACs of conv3).
+
+Everything is exact in real arithmetic; in float32 the sums run in another order, so results
+differ by rounding only (the gate measures it). Torch side (host only).
+"""
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .model import METER, METERBlock, Transformer
+
+NORMALIZATIONS_IN_GRAPH = ("standardize", "unit", "imagenet")
+
+
+def fold_bn(weight: torch.Tensor, bias, bn: nn.BatchNorm2d):
+    """(W, b) of a conv followed by eval-mode BN, as one conv: W * s, (b - mean) * s + beta."""
+    s = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    b = bias if bias is not None else torch.zeros_like(bn.running_mean)
+    shape = (-1,) + (1,) * (weight.dim() - 1)
+    return weight * s.reshape(shape), (b - bn.running_mean) * s + bn.bias
+
+
+class FastAttention(nn.Module):
+    """:class:`meter_edge.model.Attention` without the head-split permute: q, k and v of every
+    head come out of ONE broadcast MatMul with per-head weights (3*heads, dim, hd), already in
+    (B, 4, heads, N, hd) layout; the 1/sqrt(hd) scale is folded into the query weights."""
+
+    def __init__(self, attn):
+        super().__init__()
+        self.heads, self.head_dim = attn.heads, attn.head_dim
+        inner = attn.heads * attn.head_dim
+        w = attn.to_qkv.weight.detach().clone()                       # (3*inner, dim), rows t*inner + h*hd + e
+        w[:inner] *= attn.scale
+        dim = w.shape[1]
+        w = w.reshape(3 * attn.heads, attn.head_dim, dim).transpose(1, 2)  # (3*heads, dim, hd)
+        self.w_qkv = nn.Parameter(w.contiguous(), requires_grad=False)
+        out = attn.to_out[0]
+        wo = out.weight.detach().t().reshape(attn.heads, attn.head_dim, -1)         # (heads, hd, dim)
+        self.w_out = nn.Parameter(wo.contiguous(), requires_grad=False)
+        self.b_out = nn.Parameter(out.bias.detach().clone(), requires_grad=False)
+
+    def forward(self, x):
+        b, p, n, d = x.shape                                          # (B, 4, N, dim)
+        qkv = torch.matmul(x.unsqueeze(2), self.w_qkv)                # (B, 4, 3*heads, N, hd)
+        q, k, v = torch.split(qkv, self.heads, dim=2)                 # each (B, 4, heads, N, hd)
+        attn = torch.softmax(torch.matmul(q, k.transpose(-1, -2)), dim=-1)  # (B, 4, heads, N, N)
+        o = torch.matmul(attn, v)                                     # (B, 4, heads, N, hd)
+        return torch.matmul(o, self.w_out).sum(dim=2) + self.b_out    # (B, 4, N, dim)
+
+
+class FastTransformer(nn.Module):
+    """:class:`meter_edge.model.Transformer` with :class:`FastAttention` (same LayerNorms and MLP)."""
+
+    def __init__(self, t: Transformer, attention: str = "reference"):
+        super().__init__()
+        (attn_pre, ff_pre), = t.layers
+        self.norm1 = attn_pre.norm
+        self.attn = attn_pre.fn if attention == "reference" else FastAttention(attn_pre.fn)
+        self.norm2, self.ff = ff_pre.norm, ff_pre.fn
+
+    def forward(self, x):                                             # (B, 4, N, dim)
+        x = self.attn(self.norm1(x)) + x
+        return self.ff(self.norm2(x)) + x
+
+
+class FastMETERBlock(nn.Module):
+    """:class:`meter_edge.model.METERBlock` with cheaper unfold/fold.
+
+    unfold + conv2 (1x1, BN, ReLU): one 2x2 stride-2 conv to 4*dim channels (offset p = ph*2+pw
+    in channel block p), then a last-two-axes Transpose to (B, 4, N, dim).
+    conv3 (1x1, BN, ReLU) + fold: a Linear dim -> C on the tokens (fewer channels to move), a
+    Transpose to (B, C, 4, N) and DepthToSpace (CRD, torch's pixel_shuffle) to (B, C, 2h, 2w).
+    """
+
+    def __init__(self, blk: METERBlock, attention: str = "reference"):
+        super().__init__()
+        self.conv1 = blk.conv1
+        self.conv4 = blk.conv4
+        c2, bn2 = blk.conv2[0], blk.conv2[1]
+        w2, b2 = fold_bn(c2.weight.detach()[:, :, 0, 0], None, bn2)    # (dim, C), (dim,)
+        dim, cin = w2.shape
+        wu = torch.zeros(4 * dim, cin, 2, 2)
+        for ph in range(2):
+            for pw in range(2):
+                p = ph * 2 + pw
+                wu[p * dim:(p + 1) * dim, :, ph, pw] = w2
+        self.unfold_conv = nn.Conv2d(cin, 4 * dim, 2, 2, bias=True)
+        self.unfold_conv.weight.data.copy_(wu)
+        self.unfold_conv.bias.data.copy_(b2.repeat(4))
+        self.dim = dim
+        self.transformer = FastTransformer(blk.transformer, attention)
+        c3, bn3 = blk.conv3[0], blk.conv3[1]
+        w3, b3 = fold_bn(c3.weight.detach()[:, :, 0, 0], None, bn3)    # (C, dim), (C,)
+        self.fold_linear = nn.Linear(dim, w3.shape[0])
+        self.fold_linear.weight.data.copy_(w3)
+        self.fold_linear.bias.data.copy_(b3)
+
+    def forward(self, x):
+        y = self.conv1(x)                                             # (B, C, 2h, 2w)
+        b, _, hh, ww = y.shape
+        h, w = hh // 2, ww // 2
+        t = torch.relu(self.unfold_conv(y))                           # (B, 4*dim, h, w)
+        t = t.reshape(b, 4, self.dim, h * w).transpose(2, 3)          # (B, 4, N, dim)
+        t = torch.relu(self.fold_linear(self.transformer(t)))         # (B, 4, N, C)
+        c = t.shape[-1]
+        y = t.permute(0, 3, 1, 2).reshape(b, c * 4, h, w)             # (B, C*4, h, w), channel c*4 + p
+        y = F.pixel_shuffle(y, 2)                                     # (B, C, 2h, 2w)
+        return self.conv4(torch.cat([y, x], dim=1))                   # (B, C, 2h, 2w)
+
+
+ATTENTION_FORMS = ("reference", "per_head")
+
+
+def to_export_form(model: nn.Module, attention: str = "reference") -> nn.Module:
+    """A copy of ``model`` (METER, or :class:`NormalizedModel` around one) whose METER blocks are
+    :class:`FastMETERBlock`. The input is not modified. Eval mode only (BN statistics are folded).
+    Raises ValueError for an unknown ``attention`` form (see ATTENTION_FORMS)."""
+    if attention not in ATTENTION_FORMS:
+        raise ValueError("unknown attention form %r: choose one of %s" % (attention, ATTENTION_FORMS))
+    import copy
+
+    m = copy.deepcopy(model).eval()
+    meter = m.model if isinstance(m, NormalizedModel) else m
+    if not isinstance(meter, METER):
+        raise TypeError("to_export_form needs a METER model, got %s" % type(meter).__name__)
+    with torch.no_grad():
+        meter.encoder.mvit = nn.ModuleList([FastMETERBlock(b, attention) for b in meter.encoder.mvit])
+    return m
+
+
+class NormalizedModel(nn.Module):
+    """``model`` behind the card's input normalization, so the graph takes RGB in [0, 1].
+
+    "standardize" is the runtime's per-image, per-channel (x - mean) / max(std, 1e-6) with the
+    population std; "imagenet" the fixed ImageNet mean/std; "unit" nothing.
+    """
+
+    def __init__(self, model: nn.Module, normalization: str):
+        super().__init__()
+        if normalization not in NORMALIZATIONS_IN_GRAPH:
+            raise ValueError("unknown normalization %r" % normalization)
+        self.model = model
+        self.normalization = normalization
+        self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).reshape(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).reshape(1, 3, 1, 1))
+
+    def forward(self, x):
+        if self.normalization == "standardize":
+            mean = x.mean(dim=(2, 3), keepdim=True)
+            std = torch.sqrt((x - mean).pow(2).mean(dim=(2, 3), keepdim=True))
+            x = (x - mean) / torch.clamp(std, min=1e-6)
+        elif self.normalization == "imagenet":
+            x = (x - self.mean) / self.std
+        return self.model(x)

@@ -1,0 +1,362 @@
+"""ONNX-level rewrite passes for the exported METER graph (host side; onnx + numpy, no torch).
+
+* :func:`fold_conv_pairs`: a KxK conv followed by a 1x1 conv with nothing in between (METER's
+  "separable" conv: a full 3x3 conv then a 1x1 conv, BN already folded by the exporter) is one
+  KxK conv: W'[o] = sum_m W1[o, m] W3[m], b' = W1 b3 + b1. Exact in real arithmetic.
+* :func:`split_concat_convs`: Conv(Concat(a, b)) = Conv_a(a) + Conv_b(b) with the weight split
+  along its input channels: no concatenated copy, and onnxruntime fuses the Add into the conv.
+* :func:`rewrite_conv_transpose_output_padding`: ConvTranspose(k3, s2, pads 1, output_padding 1)
+  is exactly ConvTranspose(k3, s2, pads 0) cropped by one row/column at the start (a Slice):
+  the full output has 2h+1 rows, the padded one keeps rows 1..2h. Some execution providers
+  mishandle output_padding; Slice and a padding-free ConvTranspose parse everywhere.
+* :func:`convert_to_fp16`: fp16 weights and activations with float32 graph inputs/outputs
+  (Casts inserted), keeping LayerNorm's ReduceMean/Sub/Pow/Sqrt/Div chain and Softmax in fp32
+  unless asked otherwise (fp16 LayerNorm after attention can overflow, jetson.md 6.3).
+"""
+from typing import Dict, Iterable, List, Optional, Sequence, Set, Tuple
+
+import numpy as np
+
+from .deps import require
+
+# Ops the exported graph may contain at opset 13, all parsed by TensorRT 8.2's ONNX parser
+# (onnx-tensorrt 8.2-GA docs/operators.md). A test walks every exported graph against it.
+TRT82_ALLOWED_OPS = frozenset({
+    "Add", "Cast", "Concat", "Constant", "Conv", "ConvTranspose", "Div", "Gather", "MatMul", "Mul", "Pad",
+    "Pow", "ReduceMean", "Relu", "Reshape", "Shape", "Slice", "Softmax", "Split", "Sqrt", "Squeeze", "Sub",
+    "Transpose", "Unsqueeze", "Max", "Clip", "Identity", "DepthToSpace", "ReduceSum",
+})
+# Never acceptable for JetPack 4.6 targets (jetson.md section 6).
+TRT82_FORBIDDEN_OPS = frozenset({"LayerNormalization", "NonZero", "GridSample", "Einsum", "Mod", "OneHot",
+                                 "Reciprocal", "Hardmax", "MeanVarianceNormalization", "RoiAlign"})
+
+
+def _consumers(graph) -> Dict[str, List]:
+    out = {}  # type: Dict[str, List]
+    for n in graph.node:
+        for i in n.input:
+            out.setdefault(i, []).append(n)
+    return out
+
+
+def _attrs(node) -> Dict[str, object]:
+    onnx = require("onnx", "optimizing ONNX graphs")
+    return {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
+
+
+def _initializers(graph) -> Dict[str, object]:
+    return {t.name: t for t in graph.initializer}
+
+
+def _graph_outputs(graph) -> Set[str]:
+    return {o.name for o in graph.output}
+
+
+def fold_conv_pairs(model) -> int:
+    """Fold every Conv(KxK, group 1) -> Conv(1x1, group 1, stride 1, no pads) pair where the first
+    conv's output feeds only the second. Returns the number of pairs folded (model edited in place)."""
+    onnx = require("onnx", "optimizing ONNX graphs")
+    from onnx import numpy_helper
+
+    g = model.graph
+    inits = _initializers(g)
+    outs = _graph_outputs(g)
+    folded = 0
+    changed = True
+    while changed:
+        changed = False
+        cons = _consumers(g)
+        for a in list(g.node):
+            if a.op_type != "Conv" or a.output[0] in outs:
+                continue
+            users = cons.get(a.output[0], [])
+            if len(users) != 1 or users[0].op_type != "Conv":
+                continue
+            b = users[0]
+            aa, ba = _attrs(a), _attrs(b)
+            if aa.get("group", 1) != 1 or ba.get("group", 1) != 1:
+                continue
+            if b.input[1] not in inits or a.input[1] not in inits:
+                continue
+            w1 = numpy_helper.to_array(inits[b.input[1]])
+            if w1.shape[2:] != (1, 1) or any(s != 1 for s in ba.get("strides", [1, 1])) \
+                    or any(p != 0 for p in ba.get("pads", [0, 0, 0, 0])) or ba.get("auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET"):
+                continue
+            if any(d != 1 for d in ba.get("dilations", [1, 1])):
+                continue
+            w3 = numpy_helper.to_array(inits[a.input[1]]).astype(np.float64)
+            w1m = w1[:, :, 0, 0].astype(np.float64)                                    # (O, M)
+            w = np.einsum("om,mikl->oikl", w1m, w3).astype(np.float32)                  # (O, I, K, K)
+            bias = np.zeros(w1m.shape[0], np.float64)
+            if len(b.input) > 2 and b.input[2]:
+                if b.input[2] not in inits:
+                    continue
+                bias += numpy_helper.to_array(inits[b.input[2]]).astype(np.float64)
+            if len(a.input) > 2 and a.input[2]:
+                if a.input[2] not in inits:
+                    continue
+                bias += w1m @ numpy_helper.to_array(inits[a.input[2]]).astype(np.float64)
+            wname, bname = b.output[0] + "__folded_w", b.output[0] + "__folded_b"
+            g.initializer.extend([numpy_helper.from_array(w, wname),
+                                  numpy_helper.from_array(bias.astype(np.float32), bname)])
+            new = onnx.helper.make_node("Conv", [a.input[0], wname, bname], [b.output[0]],
+                                        name=(b.name or b.output[0]) + "/folded", **aa)
+            idx = list(g.node).index(a)
+            g.node.remove(a)
+            g.node.remove(b)
+            g.node.insert(idx, new)
+            folded += 1
+            changed = True
+            break
+    remove_unused_initializers(model)
+    return folded
+
+
+def rewrite_conv_transpose_output_padding(model) -> int:
+    """Replace each ConvTranspose with symmetric pads p and output_padding op by a padding-free
+    ConvTranspose plus a Slice that keeps rows/cols [p, full - p + op). Returns the count."""
+    onnx = require("onnx", "optimizing ONNX graphs")
+    from onnx import numpy_helper
+
+    g = model.graph
+    count = 0
+    for node in list(g.node):
+        if node.op_type != "ConvTranspose":
+            continue
+        at = _attrs(node)
+        op = list(at.get("output_padding", [0, 0]))
+        if not any(op) or "output_shape" in at or at.get("auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET"):
+            continue
+        pads = list(at.get("pads", [0] * 2 * len(op)))
+        nd = len(op)
+        begin, end = pads[:nd], pads[nd:]
+        if any(e - o < 0 for e, o in zip(end, op)):
+            continue
+        full = node.output[0] + "__full"
+        keep = {k: v for k, v in at.items() if k not in ("pads", "output_padding")}
+        ct = onnx.helper.make_node("ConvTranspose", list(node.input), [full], name=(node.name or full) + "/nopad", **keep)
+        # Slice [begin, -(end - op)) along the spatial axes; an end of 0 crop means "to the end".
+        starts = np.array(begin, np.int64)
+        ends = np.array([-(e - o) if e - o > 0 else np.iinfo(np.int64).max for e, o in zip(end, op)], np.int64)
+        axes = np.arange(2, 2 + nd, dtype=np.int64)
+        base = node.output[0]
+        names = [base + "__starts", base + "__ends", base + "__axes"]
+        g.initializer.extend([numpy_helper.from_array(a, n) for a, n in zip((starts, ends, axes), names)])
+        sl = onnx.helper.make_node("Slice", [full] + names, [node.output[0]], name=(node.name or base) + "/crop")
+        idx = list(g.node).index(node)
+        g.node.remove(node)
+        g.node.insert(idx, sl)
+        g.node.insert(idx, ct)
+        count += 1
+    return count
+
+
+def remove_unused_initializers(model) -> int:
+    g = model.graph
+    used = {i for n in g.node for i in n.input} | {o.name for o in g.output}
+    dead = [t for t in g.initializer if t.name not in used]
+    for t in dead:
+        g.initializer.remove(t)
+    return len(dead)
+
+
+DEFAULT_PASSES = ("fold_conv_pairs", "split_concat_convs", "conv_transpose_output_padding")
+
+
+def optimize_graph(model, passes: Sequence[str] = DEFAULT_PASSES):
+    """Apply the rewrite passes in order and return the model (edited in place); shape info is
+    re-inferred so that the result passes ``onnx.checker`` with full shape inference."""
+    onnx = require("onnx", "optimizing ONNX graphs")
+    table = {"fold_conv_pairs": fold_conv_pairs, "split_concat_convs": split_concat_convs,
+             "conv_transpose_output_padding": rewrite_conv_transpose_output_padding}
+    for name in passes:
+        table[name](model)
+    del model.graph.value_info[:]
+    return onnx.shape_inference.infer_shapes(model, strict_mode=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# FP16
+# ---------------------------------------------------------------------------------------------
+
+LAYERNORM_OPS = ("ReduceMean", "Sub", "Pow", "Sqrt", "Div", "LayerNormalization")
+
+
+def _layernorm_nodes(graph) -> Set[str]:
+    """Output names of the nodes of decomposed LayerNorms: a ReduceMean whose input x also feeds a
+    Sub(x, mean), then Pow, ReduceMean, Add(eps), Sqrt, Div (and LayerNormalization nodes)."""
+    prod = {o: n for n in graph.node for o in n.output}
+    cons = _consumers(graph)
+    keep = set()  # type: Set[str]
+    for n in graph.node:
+        if n.op_type == "LayerNormalization":
+            keep.add(n.output[0])
+            continue
+        if n.op_type != "Div" or len(n.input) != 2:
+            continue
+        sq = prod.get(n.input[1])
+        sub = prod.get(n.input[0])
+        if sq is None or sub is None or sq.op_type != "Sqrt" or sub.op_type != "Sub":
+            continue
+        add = prod.get(sq.input[0])
+        rm2 = prod.get(add.input[0]) if add is not None and add.op_type == "Add" else None
+        pw = prod.get(rm2.input[0]) if rm2 is not None and rm2.op_type == "ReduceMean" else None
+        rm1 = prod.get(sub.input[1])
+        if pw is None or pw.op_type != "Pow" or pw.input[0] != sub.output[0] or rm1 is None \
+                or rm1.op_type != "ReduceMean":
+            continue
+        keep.update(x.output[0] for x in (rm1, sub, pw, rm2, add, sq, n))
+    return keep
+
+
+def convert_to_fp16(model, keep_fp32: Iterable[str] = ("layernorm", "softmax")):
+    """An fp16 copy of ``model``: float initializers/Constants become fp16 and every node runs in
+    fp16, except the kinds named in ``keep_fp32`` ("layernorm", "softmax"); Casts join the two.
+    The graph's inputs and outputs stay float32, so the runtime feeds and reads it unchanged."""
+    onnx = require("onnx", "converting to fp16")
+    from onnx import TensorProto, helper, numpy_helper
+
+    keep_fp32 = set(keep_fp32)
+    model = onnx.shape_inference.infer_shapes(model)
+    g = model.graph
+    ftypes = {}  # tensor name -> elem type
+    for vi in list(g.value_info) + list(g.input) + list(g.output):
+        ftypes[vi.name] = vi.type.tensor_type.elem_type
+    for t in g.initializer:
+        ftypes[t.name] = t.data_type
+    for n in g.node:
+        if n.op_type == "Constant":
+            for a in n.attribute:
+                if a.name == "value":
+                    ftypes[n.output[0]] = a.t.data_type
+    fp32_nodes = set()  # type: Set[str]
+    if "layernorm" in keep_fp32:
+        fp32_nodes |= _layernorm_nodes(g)
+    if "softmax" in keep_fp32:
+        fp32_nodes |= {n.output[0] for n in g.node if n.op_type == "Softmax"}
+
+    FLOAT, HALF = TensorProto.FLOAT, TensorProto.FLOAT16
+    # tensor -> precision it is produced in (for float tensors only)
+    prec = {}  # type: Dict[str, int]
+    for i in g.input:
+        prec[i.name] = FLOAT
+    init_names = {t.name for t in g.initializer}
+    # initializers and Constants: fp16 when every consumer is an fp16 node
+    cons = _consumers(g)
+
+    def node_prec(n) -> int:
+        return FLOAT if n.output[0] in fp32_nodes else HALF
+
+    for t in g.initializer:
+        if t.data_type == FLOAT:
+            users = cons.get(t.name, [])
+            if users and all(node_prec(u) == HALF for u in users):
+                arr = numpy_helper.to_array(t).astype(np.float16)
+                t.CopyFrom(numpy_helper.from_array(arr, t.name))
+                prec[t.name] = HALF
+            else:
+                prec[t.name] = FLOAT
+    new_nodes = []
+    cast_cache = {}  # (tensor, to) -> cast output name
+    for n in g.node:
+        if n.op_type == "Constant":
+            users = cons.get(n.output[0], [])
+            for a in n.attribute:
+                if a.name == "value" and a.t.data_type == FLOAT:
+                    if users and all(node_prec(u) == HALF for u in users):
+                        arr = numpy_helper.to_array(a.t).astype(np.float16)
+                        a.t.CopyFrom(numpy_helper.from_array(arr, a.t.name))
+                        prec[n.output[0]] = HALF
+                    else:
+                        prec[n.output[0]] = FLOAT
+            new_nodes.append(n)
+            continue
+        want = node_prec(n)
+        for k, name in enumerate(n.input):
+            if not name or ftypes.get(name) != FLOAT:
+                continue
+            have = prec.get(name, FLOAT)
+            if have != want:
+                key = (name, want)
+                if key not in cast_cache:
+                    cname = "%s__to_%s" % (name, "fp16" if want == HALF else "fp32")
+                    new_nodes.append(helper.make_node("Cast", [name], [cname], to=want, name=cname))
+                    cast_cache[key] = cname
+                n.input[k] = cast_cache[key]
+        new_nodes.append(n)
+        for o in n.output:
+            if ftypes.get(o) == FLOAT:
+                prec[o] = want
+    # graph outputs back to float32
+    for o in g.output:
+        if prec.get(o.name) == HALF:
+            inner = o.name + "__fp16"
+            for n in new_nodes:
+                for k, x in enumerate(n.output):
+                    if x == o.name:
+                        n.output[k] = inner
+                for k, x in enumerate(n.input):
+                    if x == o.name:
+                        n.input[k] = inner
+            new_nodes.append(helper.make_node("Cast", [inner], [o.name], to=FLOAT, name=o.name + "__to_fp32"))
+    del g.node[:]
+    g.node.extend(new_nodes)
+    # Cast(to=...) attributes of the original graph that produce float stay as they are; drop
+    # stale value_info and re-infer
+    del g.value_info[:]
+    return onnx.shape_inference.infer_shapes(model, strict_mode=True)
+
+
+def split_concat_convs(model) -> int:
+    """Conv(Concat(a, b, axis=1)) -> Conv(a, W[:, :ca]) + Conv(b, W[:, ca:]) (group-1 convs whose
+    concat feeds only them): no concatenated copy, and onnxruntime fuses the Add into the conv."""
+    onnx = require("onnx", "optimizing ONNX graphs")
+    from onnx import numpy_helper
+
+    g = model.graph
+    inits = _initializers(g)
+    shapes = {}
+    inferred = onnx.shape_inference.infer_shapes(model)
+    for vi in list(inferred.graph.value_info) + list(inferred.graph.input):
+        dims = [d.dim_value for d in vi.type.tensor_type.shape.dim]
+        shapes[vi.name] = dims
+    cons = _consumers(g)
+    count = 0
+    for cat in list(g.node):
+        if cat.op_type != "Concat" or _attrs(cat).get("axis") != 1 or len(cat.input) < 2:
+            continue
+        users = cons.get(cat.output[0], [])
+        if len(users) != 1 or users[0].op_type != "Conv" or cat.output[0] in _graph_outputs(g):
+            continue
+        conv = users[0]
+        at = _attrs(conv)
+        if at.get("group", 1) != 1 or conv.input[1] not in inits:
+            continue
+        chans = [shapes.get(i, [0, 0])[1] if len(shapes.get(i, [])) > 1 else 0 for i in cat.input]
+        if not all(chans):
+            continue
+        w = numpy_helper.to_array(inits[conv.input[1]])
+        if sum(chans) != w.shape[1]:
+            continue
+        parts, start, new_nodes = [], 0, []
+        for k, (inp, c) in enumerate(zip(cat.input, chans)):
+            wn = "%s__split%d_w" % (conv.output[0], k)
+            g.initializer.append(numpy_helper.from_array(np.ascontiguousarray(w[:, start:start + c]), wn))
+            start += c
+            ins = [inp, wn] + ([conv.input[2]] if k == 0 and len(conv.input) > 2 and conv.input[2] else [])
+            out = "%s__split%d" % (conv.output[0], k)
+            new_nodes.append(onnx.helper.make_node("Conv", ins, [out], name=out, **at))
+            parts.append(out)
+        acc = parts[0]
+        for k, part in enumerate(parts[1:], 1):
+            out = conv.output[0] if k == len(parts) - 1 else "%s__sum%d" % (conv.output[0], k)
+            new_nodes.append(onnx.helper.make_node("Add", [acc, part], [out], name=out + "/add"))
+            acc = out
+        idx = list(g.node).index(cat)
+        g.node.remove(cat)
+        g.node.remove(conv)
+        for n in reversed(new_nodes):
+            g.node.insert(idx, n)
+        count += 1
+    remove_unused_initializers(model)
+    return count

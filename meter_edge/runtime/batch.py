@@ -1,0 +1,401 @@
+"""What ``meter-edge infer`` does, as a library: inputs -> planned outputs -> written files.
+
+- :func:`collect_inputs` turns files, globs and folders into image and video lists, refusing a
+  missing path, an unreadable folder or a folder without images before any work;
+- :func:`plan_image_outputs` / :func:`plan_video_outputs` name every output file and refuse,
+  before any work, outputs that exist (unless ``overwrite``);
+- :func:`run_images` / :func:`run_video` run the stream pipeline and write each output
+  atomically; an image that cannot be read is reported and skipped.
+Torch-free, Python 3.8.
+"""
+import glob
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from ..errors import InputError, MeterEdgeError, OutputError, UsageError
+from .colormap import RANGE_MODES, colorize_for, side_by_side
+from .io import (AtomicVideoWriter, IMAGE_EXTENSIONS, check_writable_dir, is_image_path, is_video_path,
+                 read_image, write_depth_png, write_image, write_npy)
+from .pointcloud import resolve_intrinsics, write_pointcloud
+from .postprocess import UPSAMPLING
+from .stream import SourceItem, StreamReport, VideoSource, run_stream
+
+PathLike = Union[str, Path]
+GLOB_CHARS = "*?["
+
+
+@dataclass
+class InputPlan:
+    """Images (in order, without repeats) and videos to run; ``camera`` is a device index."""
+
+    images: List[Path] = field(default_factory=list)
+    videos: List[Path] = field(default_factory=list)
+    camera: Optional[int] = None
+
+    @property
+    def count(self) -> int:
+        return len(self.images) + len(self.videos) + (self.camera is not None)
+
+
+def _images_in_folder(folder: Path) -> List[Path]:
+    try:
+        names = sorted(os.listdir(str(folder)))
+    except OSError as exc:
+        raise InputError("cannot read folder %s (%s): check its permissions" % (folder, exc.strerror or exc)) from None
+    return [folder / n for n in names if not n.startswith(".") and is_image_path(n) and (folder / n).is_file()]
+
+
+def collect_inputs(inputs: Sequence[PathLike], camera: Optional[int] = None) -> InputPlan:
+    """Expand ``inputs`` (image/video files, quoted globs, folders of images) into an InputPlan.
+
+    Raises InputError for a missing path, a glob that matches nothing, an unreadable folder or a
+    folder without images; UsageError for no input at all or a camera mixed with files.
+    """
+    plan = InputPlan(camera=camera)
+    if camera is not None and inputs:
+        raise UsageError("--camera runs alone: drop the file arguments or the --camera option")
+    if camera is None and not inputs:
+        raise UsageError("give image files, a folder, a video or --camera N (or --sample to try the bundled image)")
+    seen = set()
+
+    def add(p: Path) -> None:
+        key = os.path.realpath(str(p))
+        if key in seen:
+            return
+        seen.add(key)
+        (plan.videos if is_video_path(p) else plan.images).append(p)
+
+    for raw in inputs:
+        text = str(raw)
+        p = Path(text).expanduser()
+        if not p.exists() and any(ch in text for ch in GLOB_CHARS):
+            matches = sorted(m for m in glob.glob(str(p)) if Path(m).is_file())
+            if not matches:
+                raise InputError("no file matches %s: check the pattern" % text)
+            for m in matches:
+                add(Path(m))
+        elif p.is_dir():
+            found = _images_in_folder(p)
+            if not found:
+                raise InputError("folder %s has no images (%s): point at the images or their folder"
+                                 % (p, " ".join(IMAGE_EXTENSIONS[:5])))
+            for m in found:
+                add(m)
+        elif p.exists():
+            add(p)
+        else:
+            raise InputError("%s does not exist: check the path" % p)
+    return plan
+
+
+@dataclass
+class OutputOptions:
+    """Which files to write per image and how (see ``meter-edge infer --help``)."""
+
+    npy: bool = True
+    depth_png: bool = True
+    color: bool = True
+    side_by_side: bool = False
+    pointcloud: bool = False
+    frames: bool = False            # video: per-frame files as well as the output video
+    range_mode: str = "card"        # colour range: the card's fixed range or per image
+    upsampling: str = "bilinear"
+    fx: Optional[float] = None
+    fy: Optional[float] = None
+    cx: Optional[float] = None
+    cy: Optional[float] = None
+    ply_stride: int = 1
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        if self.range_mode not in RANGE_MODES:
+            raise UsageError("unknown colour range %r: choose one of %s" % (self.range_mode, ", ".join(RANGE_MODES)))
+        if self.upsampling not in UPSAMPLING:
+            raise UsageError("unknown upsampling %r: choose one of %s" % (self.upsampling, ", ".join(UPSAMPLING)))
+        if self.ply_stride < 1:
+            raise UsageError("--ply-stride must be at least 1, got %d" % self.ply_stride)
+
+
+def output_names(stem: str, opts: OutputOptions) -> Dict[str, str]:
+    """File names (kind -> name) of one image's outputs."""
+    names = {}
+    if opts.npy:
+        names["npy"] = "%s.npy" % stem
+    if opts.depth_png:
+        names["depth_png"] = "%s_depth.png" % stem
+    if opts.color:
+        names["color_png"] = "%s_color.png" % stem
+    if opts.side_by_side:
+        names["side_by_side_png"] = "%s_side.png" % stem
+    if opts.pointcloud:
+        names["ply"] = "%s.ply" % stem
+    return names
+
+
+def _unique_stems(paths: Sequence[Path]) -> List[str]:
+    # Two inputs a/x.png and b/x.png must not write the same x.npy: the second becomes x-2.
+    used = {}  # type: Dict[str, int]
+    stems = []
+    for p in paths:
+        stem = p.stem
+        n = used.get(stem, 0) + 1
+        used[stem] = n
+        stems.append(stem if n == 1 else "%s-%d" % (stem, n))
+    return stems
+
+
+def _refuse_existing(paths: Sequence[Path], overwrite: bool) -> None:
+    if overwrite:
+        return
+    existing = [p for p in paths if p.exists()]
+    if existing:
+        more = " (and %d more outputs)" % (len(existing) - 1) if len(existing) > 1 else ""
+        raise OutputError("%s exists%s: pass --overwrite to replace, or choose another --output-dir"
+                          % (existing[0], more))
+
+
+def plan_image_outputs(images: Sequence[Path], out_dir: Path, opts: OutputOptions) -> List[Dict[str, Path]]:
+    """Output paths per image (same order); OutputError if any exists and not ``opts.overwrite``."""
+    plans = [{k: out_dir / v for k, v in output_names(stem, opts).items()} for stem in _unique_stems(images)]
+    _refuse_existing([p for plan in plans for p in plan.values()], opts.overwrite)
+    return plans
+
+
+def plan_video_outputs(stem: str, out_dir: Path, opts: OutputOptions) -> Dict[str, Path]:
+    """The output video(s) and, with ``opts.frames``, the per-frame folder of a video or camera."""
+    plan = {"color_video": out_dir / ("%s_color.avi" % stem)}
+    if opts.side_by_side:
+        plan["side_by_side_video"] = out_dir / ("%s_side.avi" % stem)
+    if opts.frames:
+        plan["frames_dir"] = out_dir / ("%s_frames" % stem)
+    paths = [p for k, p in plan.items() if k != "frames_dir"]
+    frames_dir = plan.get("frames_dir")
+    if frames_dir is not None and frames_dir.is_dir() and any(frames_dir.iterdir()):
+        paths.append(frames_dir)
+    _refuse_existing(paths, opts.overwrite)
+    return plan
+
+
+def new_output_dir(base: Optional[PathLike] = None) -> Path:
+    """Create and return a new folder ``depth-YYYYmmdd-HHMMSS`` (``-2``, ``-3``... if taken) in
+    ``base`` (the current directory). Raises OutputError when ``base`` is not writable."""
+    root = check_writable_dir(Path(base) if base is not None else Path.cwd(), create=False)
+    stamp = time.strftime("depth-%Y%m%d-%H%M%S")
+    for n in range(1, 1000):
+        d = root / (stamp if n == 1 else "%s-%d" % (stamp, n))
+        try:
+            d.mkdir()
+            return d
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise OutputError("cannot create folder %s (%s): choose --output-dir" % (d, exc.strerror or exc)) from None
+    raise OutputError("too many output folders named %s* in %s: choose --output-dir" % (stamp, root))
+
+
+@dataclass
+class ItemResult:
+    """One input's outcome: the files written (kind -> path) or the error that skipped it."""
+
+    input: str
+    ok: bool
+    outputs: Dict[str, str] = field(default_factory=dict)
+    error: Optional[str] = None
+    notes: List[str] = field(default_factory=list)
+    size_hw: Optional[Tuple[int, int]] = None
+    frames: int = 0
+    depth_min_m: Optional[float] = None
+    depth_max_m: Optional[float] = None
+    timings_ms: Dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> Dict[str, Any]:
+        d = {"input": self.input, "ok": self.ok, "outputs": self.outputs, "error": self.error}
+        if self.notes:
+            d["notes"] = self.notes
+        if self.size_hw is not None:
+            d["size_hw"] = list(self.size_hw)
+        if self.frames:
+            d["frames"] = self.frames
+        if self.depth_min_m is not None:
+            d["depth_min_m"] = round(self.depth_min_m, 4)
+            d["depth_max_m"] = round(self.depth_max_m, 4)
+        if self.timings_ms:
+            d["timings_ms"] = {k: round(v, 3) for k, v in self.timings_ms.items()}
+        return d
+
+
+def _image_notes(image: np.ndarray) -> List[str]:
+    notes = []
+    if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1):
+        notes.append("grayscale input replicated to 3 channels (METER was trained on colour images)")
+    elif image.ndim == 3 and image.shape[2] == 4:
+        notes.append("alpha channel dropped")
+    if image.dtype == np.uint16:
+        notes.append("16-bit input scaled by 1/65535")
+    return notes
+
+
+def write_depth_outputs(paths: Dict[str, Path], image: np.ndarray, depth: np.ndarray, card: Any,
+                        opts: OutputOptions) -> Dict[str, str]:
+    """Write the outputs ``paths`` names for one image and its depth (each atomically)."""
+    written = {}
+    if "npy" in paths:
+        written["npy"] = str(write_npy(paths["npy"], depth.astype(np.float32, copy=False)))
+    if "depth_png" in paths:
+        written["depth_png"] = str(write_depth_png(paths["depth_png"], depth))
+    color = None
+    if "color_png" in paths or "side_by_side_png" in paths:
+        color = colorize_for(depth, card, opts.range_mode)
+    if "color_png" in paths:
+        written["color_png"] = str(write_image(paths["color_png"], color))
+    if "side_by_side_png" in paths:
+        written["side_by_side_png"] = str(write_image(paths["side_by_side_png"], side_by_side(image, color)))
+    if "ply" in paths:
+        cam = resolve_intrinsics(card, (depth.shape[1], depth.shape[0]), opts.fx, opts.fy, opts.cx, opts.cy)
+        write_pointcloud(paths["ply"], depth, cam, image, stride=opts.ply_stride)
+        written["ply"] = str(paths["ply"])
+    return written
+
+
+def _file_source(images: Sequence[Path]) -> Iterator[SourceItem]:
+    for i, p in enumerate(images):
+        try:
+            yield i, read_image(p)
+        except InputError as exc:
+            yield i, exc
+
+
+@dataclass
+class InferReport:
+    """A whole ``infer`` run: one ItemResult per input plus the stream's timing."""
+
+    output_dir: str
+    items: List[ItemResult] = field(default_factory=list)
+    stream: StreamReport = field(default_factory=StreamReport)
+
+    @property
+    def ok_count(self) -> int:
+        return sum(1 for it in self.items if it.ok)
+
+    @property
+    def failed_count(self) -> int:
+        return sum(1 for it in self.items if not it.ok)
+
+    def exit_code(self) -> int:
+        """0 all written, 1 some inputs failed (the others written), 2 none written."""
+        if self.failed_count == 0:
+            return 0
+        return 1 if self.ok_count else 2
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {"output_dir": self.output_dir, "count": len(self.items), "ok": self.ok_count,
+                "failed": self.failed_count, "frames": self.stream.frames,
+                "seconds": round(self.stream.seconds, 4), "fps": round(self.stream.fps, 3),
+                "mean_ms": {k: round(v, 3) for k, v in self.stream.mean_ms().items()},
+                "interrupted": self.stream.interrupted, "items": [it.to_dict() for it in self.items]}
+
+
+Progress = Callable[[ItemResult], None]
+
+
+def run_images(estimator: Any, images: Sequence[Path], out_dir: Path, opts: OutputOptions,
+               progress: Optional[Progress] = None, report: Optional[InferReport] = None) -> InferReport:
+    """Depth for every image, outputs written to ``out_dir`` (decode, inference and writing
+    overlapped). Unreadable images are reported in their ItemResult and skipped.
+
+    Raises OutputError before any work when an output exists (without ``opts.overwrite``), and
+    OutputError if writing fails midway (the file being written is never left half-written).
+    """
+    check_writable_dir(out_dir)
+    plans = plan_image_outputs(images, out_dir, opts)
+    report = report if report is not None else InferReport(str(out_dir))
+    results = [None] * len(images)  # type: List[Optional[ItemResult]]
+
+    def sink(i: int, image: np.ndarray, depth: np.ndarray, timings: Dict[str, float]) -> None:
+        t0 = time.perf_counter()
+        written = write_depth_outputs(plans[i], image, depth, estimator.card, opts)
+        timings["write"] = (time.perf_counter() - t0) * 1e3
+        finite = depth[np.isfinite(depth)]
+        res = ItemResult(str(images[i]), True, written, notes=_image_notes(image), size_hw=tuple(depth.shape),
+                         depth_min_m=float(finite.min()) if finite.size else None,
+                         depth_max_m=float(finite.max()) if finite.size else None, timings_ms=dict(timings))
+        results[i] = res
+        if progress is not None:
+            progress(res)
+
+    def on_error(i: int, exc: BaseException) -> None:
+        res = ItemResult(str(images[i]), False, error=str(exc))
+        results[i] = res
+        if progress is not None:
+            progress(res)
+
+    stream = run_stream(estimator, _file_source(images), sink, on_error=on_error, upsampling=opts.upsampling)
+    report.items.extend(r for r in results if r is not None)
+    _merge_stream(report.stream, stream)
+    return report
+
+
+def _merge_stream(total: StreamReport, part: StreamReport) -> None:
+    total.frames += part.frames
+    total.failed += part.failed
+    total.seconds += part.seconds
+    total.interrupted = total.interrupted or part.interrupted
+    for k, v in part.stage_ms.items():
+        total.stage_ms[k].extend(v)
+
+
+def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opts: OutputOptions,
+              progress: Optional[Callable[[int], None]] = None,
+              report: Optional[InferReport] = None) -> InferReport:
+    """Depth for every frame of ``source`` (video file or camera) -> ``<stem>_color.avi`` (and
+    ``<stem>_side.avi`` with side-by-side; per-frame files in ``<stem>_frames/`` with
+    ``opts.frames``). Ctrl-C ends a camera run and keeps what was recorded; an error deletes
+    the partial videos. Raises OutputError for existing outputs before any work.
+    """
+    check_writable_dir(out_dir)
+    plan = plan_video_outputs(stem, out_dir, opts)
+    report = report if report is not None else InferReport(str(out_dir))
+    frame_opts = None
+    if opts.frames:
+        check_writable_dir(plan["frames_dir"])
+        frame_opts = opts
+    writers = {k: AtomicVideoWriter(plan[k], source.fps) for k in ("color_video", "side_by_side_video") if k in plan}
+    ranges = []  # type: List[Tuple[float, float]]
+
+    def sink(i: int, image: np.ndarray, depth: np.ndarray, timings: Dict[str, float]) -> None:
+        color = colorize_for(depth, estimator.card, opts.range_mode)
+        writers["color_video"].write(color)
+        if "side_by_side_video" in writers:
+            writers["side_by_side_video"].write(side_by_side(image, color))
+        if frame_opts is not None:
+            names = output_names("%06d" % i, frame_opts)
+            write_depth_outputs({k: plan["frames_dir"] / v for k, v in names.items()}, image, depth,
+                                estimator.card, frame_opts)
+        finite = depth[np.isfinite(depth)]
+        if finite.size:
+            ranges.append((float(finite.min()), float(finite.max())))
+        if progress is not None:
+            progress(i)
+
+    try:
+        stream = run_stream(estimator, source, sink, upsampling=opts.upsampling)
+    except BaseException:
+        for w in writers.values():
+            w.abort()
+        raise
+    outputs = {k: str(w.close()) for k, w in writers.items()}
+    if "frames_dir" in plan:
+        outputs["frames_dir"] = str(plan["frames_dir"])
+    item = ItemResult(source.name, True, outputs, size_hw=tuple(source.size_hw), frames=stream.frames,
+                      timings_ms=stream.mean_ms())
+    if ranges:
+        item.depth_min_m = min(r[0] for r in ranges)
+        item.depth_max_m = max(r[1] for r in ranges)
+    report.items.append(item)
+    _merge_stream(report.stream, stream)
+    return report

@@ -1,0 +1,89 @@
+"""Exported models by name: the cache of ``.onnx`` files under $METER_EDGE_HOME. Torch-free, 3.8.
+
+``meter-edge infer --variant xxs --dataset nyu`` looks for ``nyu-xxs.onnx`` in
+``$METER_EDGE_HOME/models/``, then for what a plain ``meter-edge export --variant xxs`` writes
+(``./export/meter_xxs_nyu_192x256_fp32.onnx``). When there is none it exports one into the cache
+if torch is installed (a host), else says in one line how to export it elsewhere.
+"""
+import importlib.util
+import sys
+from pathlib import Path
+from typing import Callable, List, Optional
+
+from ..errors import BackendUnavailableError
+from ..variants import get_variant
+from ..weights import home_dir, official_for
+
+MODELS_SUBDIR = "models"
+
+
+def model_name(variant: str, dataset: str) -> str:
+    """The official name of a variant/dataset pair, e.g. ``nyu-xxs`` (UsageError if unknown)."""
+    return official_for(get_variant(variant).name, dataset).name
+
+
+def models_dir() -> Path:
+    """Where cached exports live: $METER_EDGE_HOME/models."""
+    return home_dir() / MODELS_SUBDIR
+
+
+def candidate_paths(variant: str, dataset: str) -> List[Path]:
+    """Where an export of ``variant``/``dataset`` is looked for, in order (the cache first)."""
+    from ..cards import official_card
+    from ..onnx_export import default_output_path  # torch-free at import (a test checks)
+
+    name = model_name(variant, dataset)
+    return [models_dir() / ("%s.onnx" % name), default_output_path(official_card(get_variant(variant).name, dataset))]
+
+
+def find_cached_model(variant: str, dataset: str) -> Optional[Path]:
+    """The cached export of ``variant`` on ``dataset``, or None."""
+    return next((p for p in candidate_paths(variant, dataset) if p.is_file()), None)
+
+
+def _importable(name: str) -> bool:
+    if name in sys.modules:  # None there means "blocked": importing it would fail
+        return sys.modules[name] is not None
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def torch_available() -> bool:
+    """True on a host that can export (torch and onnx importable); checked without importing."""
+    return _importable("torch") and _importable("onnx")
+
+
+def ensure_model(variant: str, dataset: str, notify: Optional[Callable[[str], None]] = None) -> Path:
+    """Path of an exported model for ``variant``/``dataset``: the cached one, else a fresh export
+    of the official checkpoint into the cache (torch hosts only).
+
+    Raises BackendUnavailableError (torch missing) saying how to export on a host, and whatever
+    the export raises (e.g. WeightsNotFoundError with the fetch command).
+    """
+    found = find_cached_model(variant, dataset)
+    if found is not None:
+        return found
+    name = model_name(variant, dataset)
+    target = candidate_paths(variant, dataset)[0]
+    if not torch_available():
+        raise BackendUnavailableError(
+            "no exported %s model in %s and torch is not installed here: on a host run `meter-edge export "
+            "--variant %s --dataset %s --output %s.onnx`, copy the file here and pass --model %s.onnx (or put it "
+            "in %s)" % (name, target.parent, get_variant(variant).name, dataset, name, name, target.parent))
+    if notify is not None:
+        notify("exporting %s to %s (once; later runs reuse it)" % (name, target))
+    target.parent.mkdir(parents=True, exist_ok=True)
+    export_official(variant, dataset, target)
+    return target
+
+
+def export_official(variant: str, dataset: str, target: Path) -> Path:
+    """Export the official checkpoint of ``variant``/``dataset`` to ``target`` with the export
+    command's library call (host side: torch; gated like `meter-edge export`)."""
+    from ..onnx_export import export_onnx  # host side; imports torch only inside its functions
+
+    export_onnx(get_variant(variant).name, dataset=dataset, weights=model_name(variant, dataset), output=target,
+                overwrite=True)
+    return target

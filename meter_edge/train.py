@@ -1,0 +1,463 @@
+"""Training METER with the paper's recipe (host side: torch).
+
+Recipe (paper section IV-A): AdamW (betas 0.9/0.999, weight decay 0.01), lr 1e-3 multiplied
+by 0.1 every 20 epochs (StepLR, stepped once per epoch), batch 128, 60 epochs, the balanced
+loss (:mod:`meter_edge.loss`, weights per training unit) and the augmentation of
+:mod:`meter_edge.augment` (each transform p = 0.5).
+
+Data path, per sample:
+  - input: the RGB image (augmented in [0, 1] when training) through the model card's
+    preprocessing (:func:`meter_edge.runtime.preprocess.preprocess`: INTER_AREA resize to the
+    card's input size, per-image standardization for the NYU card, x/255 for KITTI);
+  - target: depth in the card's unit (cm for NYU, dm for KITTI) at the model's output
+    resolution (1/4 of the input). The ground truth is reduced with a *masked area* resize:
+    each output cell is the mean of the valid (> 0, <= cap) ground-truth pixels it covers, and
+    is invalid when it covers none. Area keeps the average depth of a cell (nearest would pick
+    one noisy pixel); masking keeps holes from dragging depths toward 0. Invalid cells are
+    excluded from the loss (see :class:`meter_edge.loss.BalancedLoss`'s ``mask``).
+
+Each epoch ends with a validation by :func:`meter_edge.evaluate.evaluate` (the paper's metrics,
+same protocol as ``meter-edge eval``). The best epoch by validation RMSE is kept at ``output``
+as a plain state dict in the official layout (``METER.state_dict()``), written through a
+temporary file and ``os.replace`` and never replaced by a worse epoch. ``<output>.resume``
+holds model + optimizer + scheduler + epoch + variant for ``resume=True``; ``<output>.log.jsonl``
+gets one JSON object per event.
+
+Distributed: under ``torchrun`` (WORLD_SIZE > 1) training runs as DDP (gloo on CPU, NCCL on
+CUDA) with a DistributedSampler; ``batch_size`` is the global batch, split evenly across
+processes; rank 0 validates, saves and logs.
+"""
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from ._version import __version__
+from .augment import NO_AUGMENT, AugmentConfig, augment, make_rng
+from .cards import ModelCard, get_dataset, official_card
+from .checkpoints import load_checkpoint, load_weights_into
+from .datasets import DepthDataset, get_format, open_dataset
+from .errors import CheckpointError, OutputError, UsageError
+from .evaluate import TorchPredictor, evaluate
+from .loss import BalancedLoss, LossWeights, default_loss_weights
+from .metrics import DEFAULT_CAP_M, crop_mask
+from .model import create_model
+from .runtime.preprocess import cv2, preprocess
+from .sizes import output_size, parse_input_size
+from .variants import get_variant
+
+RESUME_KIND = "meter-edge-resume"
+LOSS_TERMS = ("loss", "depth", "grad", "norm", "ssim")
+StepCallback = Callable[[Dict[str, Any]], None]
+
+
+@dataclass
+class TrainConfig:
+    """Everything one training run needs; defaults are the paper's recipe.
+
+    dataset: the card ("nyu": standardized input, cm; "kitti": x/255, dm); default from the
+    format (kitti for "kitti", nyu otherwise). val_data/val_format: a separate validation set;
+    otherwise ``val_fraction`` of the data is held out (0: validate on the training pairs,
+    unaugmented). batch_size is global (split across DDP processes).
+    """
+
+    data: str
+    format: str
+    variant: str
+    output: str
+    dataset: Optional[str] = None
+    epochs: int = 60
+    batch_size: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    betas: Tuple[float, float] = (0.9, 0.999)
+    lr_step_epochs: int = 20
+    lr_gamma: float = 0.1
+    weights: Optional[str] = None
+    resume: bool = False
+    overwrite: bool = False
+    device: str = "cpu"
+    input_size: Optional[Tuple[int, int]] = None
+    val_data: Optional[str] = None
+    val_format: Optional[str] = None
+    val_fraction: float = 0.1
+    val_crop: Optional[str] = None
+    augment: bool = True
+    augment_config: AugmentConfig = field(default_factory=AugmentConfig)
+    loss_weights: Optional[LossWeights] = None
+    workers: int = 0
+    seed: int = 0
+    log: Optional[str] = None
+    dataset_options: Dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class TrainResult:
+    """What a run produced: the best checkpoint (official layout), the resume file, the log."""
+
+    output: Path
+    resume_path: Path
+    log_path: Path
+    best_epoch: int
+    best_metric: float
+    epochs_run: int
+    history: List[Dict[str, Any]]
+    card: Optional[ModelCard] = None  # the card the model was trained for (input size, unit)
+    rank: int = 0                     # DDP rank of this process; only rank 0 validates and saves
+
+
+def resume_path_for(output: Union[str, Path]) -> Path:
+    p = Path(output)
+    return p.with_name(p.name + ".resume")
+
+
+def log_path_for(output: Union[str, Path]) -> Path:
+    p = Path(output)
+    return p.with_name(p.name + ".log.jsonl")
+
+
+def masked_area_resize(depth: np.ndarray, size_hw: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
+    """(H, W) depth with 0 = invalid -> (h, w) mean of the valid pixels per cell, and the valid mask."""
+    h, w = int(size_hw[0]), int(size_hw[1])
+    valid = (depth > 0).astype(np.float32)
+    if depth.shape == (h, w):
+        return depth.astype(np.float32), valid > 0
+    num = cv2.resize(depth.astype(np.float32) * valid, (w, h), interpolation=cv2.INTER_AREA)
+    den = cv2.resize(valid, (w, h), interpolation=cv2.INTER_AREA)
+    ok = den > 1e-6
+    return np.where(ok, num / np.where(ok, den, 1.0), 0).astype(np.float32), ok
+
+
+class TrainingSet(Dataset):
+    """A DepthDataset (subset ``indices``) -> (input (3, H, W), target (1, h, w), mask (1, h, w)).
+
+    Augmentation draws from a Generator seeded by (seed, epoch, index): a run is reproducible
+    whatever the number of loader workers. Call ``set_epoch`` before each epoch.
+    """
+
+    def __init__(self, data: DepthDataset, indices: Sequence[int], card: ModelCard,
+                 augment_config: Optional[AugmentConfig], seed: int = 0):
+        self.data = data
+        self.indices = list(indices)
+        self.card = card
+        self.augment_config = augment_config
+        self.seed = seed
+        self.epoch = 0
+        self.out_hw = output_size(card.input_size)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int):
+        sample = self.data[self.indices[i]]
+        unit = self.card.metres_per_unit
+        cap_units = self.card.depth_cap_m / unit
+        depth = sample.depth_m / np.float32(unit)
+        depth = np.where(depth <= cap_units, depth, 0).astype(np.float32)
+        if self.augment_config is not None and self.augment_config != NO_AUGMENT:
+            rgb, depth, _ = augment(sample.rgb.astype(np.float32) / np.float32(255.0), depth,
+                                    make_rng(self.seed, self.epoch, self.indices[i]), self.augment_config)
+            x = preprocess(rgb, self.card)[0]
+            depth = np.where(depth <= cap_units, depth, 0).astype(np.float32)
+        else:
+            x = preprocess(sample.rgb, self.card)[0]  # uint8: exactly the inference recipe
+        target, mask = masked_area_resize(depth, self.out_hw)
+        return torch.from_numpy(x), torch.from_numpy(target[None]), torch.from_numpy(mask[None])
+
+
+def _dist_info() -> Tuple[int, int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    return world, rank, local
+
+
+def save_atomic(obj: Any, path: Union[str, Path]) -> None:
+    """torch.save to a temporary file in ``path``'s folder, then os.replace: never a partial file."""
+    p = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=".%s." % p.name, suffix=".part", dir=str(p.parent))
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, str(p))
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_resume_state(path: Union[str, Path], variant: str) -> Dict[str, Any]:
+    """Read a resume file (weights_only=True) and check it is one, for ``variant``.
+
+    The model weights go through :func:`meter_edge.checkpoints.load_checkpoint` like any
+    checkpoint; optimizer and scheduler state are plain tensors and numbers, so weights_only
+    loading takes them too. Raises CheckpointError (missing, broken, other variant).
+    """
+    p = Path(path)
+    model_sd = load_checkpoint(p)  # validates the file and unwraps "model"
+    try:
+        state = torch.load(str(p), map_location="cpu", weights_only=True)
+    except Exception as exc:  # load_checkpoint already read it, so this is unexpected
+        raise CheckpointError("cannot read resume file %s (%s)" % (p, str(exc).splitlines()[0][:120])) from None
+    if not isinstance(state, dict) or state.get("kind") != RESUME_KIND:
+        raise CheckpointError("%s is not a meter-edge resume file: resume needs the <output>.resume file "
+                              "written by `meter-edge train`" % p)
+    if state.get("variant") != variant:
+        raise CheckpointError("resume file %s is for METER-%s, not %s: pass --variant %s or another --output"
+                              % (p, state.get("variant"), variant, state.get("variant")))
+    state["model"] = model_sd
+    return state
+
+
+def _split(n: int, fraction: float, seed: int) -> Tuple[List[int], List[int]]:
+    if fraction <= 0 or n < 2:
+        idx = list(range(n))
+        return idx, idx
+    k = min(n - 1, max(1, int(round(n * fraction))))
+    perm = np.random.default_rng(seed).permutation(n).tolist()
+    return sorted(perm[k:]), sorted(perm[:k])
+
+
+class _Subset(DepthDataset):
+    def __init__(self, base: DepthDataset, indices: Sequence[int]):
+        self.base, self.idx = base, list(indices)
+        self.root, self.dataset = base.root, base.dataset
+        self.pairs = self.idx
+        self.names = [base.names[i] for i in self.idx]
+
+    def __getitem__(self, i: int):
+        return self.base[self.idx[i]]
+
+
+def _check_config(cfg: TrainConfig) -> None:
+    if cfg.epochs < 1:
+        raise UsageError("--epochs must be at least 1, got %d" % cfg.epochs)
+    if cfg.batch_size < 1:
+        raise UsageError("--batch-size must be at least 1, got %d" % cfg.batch_size)
+    if not cfg.lr > 0:
+        raise UsageError("--lr must be positive, got %r" % cfg.lr)
+    if cfg.lr_step_epochs < 1:
+        raise UsageError("the lr step must be at least 1 epoch, got %d" % cfg.lr_step_epochs)
+    if not 0 <= cfg.val_fraction < 1:
+        raise UsageError("--val-fraction must be in [0, 1), got %r" % cfg.val_fraction)
+    if cfg.device not in ("cpu", "cuda"):
+        raise UsageError("--device must be cpu or cuda, got %r" % cfg.device)
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda, but this torch sees no CUDA GPU (torch %s): use --device cpu"
+                         % torch.__version__)
+    if cfg.resume and cfg.weights:
+        raise UsageError("--weights starts a new run from a checkpoint; --resume continues one: give only one")
+    if cfg.workers < 0:
+        raise UsageError("--workers must be 0 or more")
+
+
+def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
+          on_epoch: Optional[StepCallback] = None) -> TrainResult:
+    """Train METER-``cfg.variant`` on ``cfg.data`` and keep the best checkpoint at ``cfg.output``.
+
+    ``on_step`` / ``on_epoch`` (rank 0 only) receive dicts with the running loss terms / the
+    epoch record (also written to the JSON-lines log). Every argument and the data are checked
+    before the first step. Raises UsageError (bad options, batch larger than the data, CUDA
+    missing), DataError (data folder missing, no pairs, sizes or dtypes wrong), CheckpointError
+    (bad --weights, resume file missing or of another variant), OutputError (output exists
+    without overwrite/resume, folder missing).
+    """
+    _check_config(cfg)
+    variant = get_variant(cfg.variant).name
+    fmt = get_format(cfg.format)
+    data = open_dataset(cfg.data, fmt.name, **cfg.dataset_options)
+    dataset_name = cfg.dataset or data.dataset
+    card = official_card(variant, get_dataset(dataset_name).name) if variant != "test" else \
+        _test_card(dataset_name)
+    if cfg.input_size is not None:
+        card = card.with_overrides(input_size=parse_input_size(cfg.input_size))
+    card = card.with_overrides(checkpoint=str(cfg.output))
+
+    if cfg.val_data is not None:
+        val_fmt = get_format(cfg.val_format or cfg.format).name
+        val_data = open_dataset(cfg.val_data, val_fmt, **(cfg.dataset_options if val_fmt == fmt.name else {}))
+        train_idx = list(range(len(data)))
+    else:
+        train_idx, val_idx = _split(len(data), cfg.val_fraction, cfg.seed)
+        val_data = data if val_idx == train_idx else _Subset(data, val_idx)
+    if cfg.batch_size > len(train_idx):
+        raise UsageError("batch size %d is larger than the %d training pairs in %s: pass --batch-size %d or less"
+                         % (cfg.batch_size, len(train_idx), cfg.data, len(train_idx)))
+    # Read one pair of each set now, so a malformed file fails before any training.
+    data[train_idx[0]]
+    val_data[0]
+
+    output = Path(cfg.output)
+    resume_file = resume_path_for(output)
+    log_file = Path(cfg.log) if cfg.log else log_path_for(output)
+    if not output.parent.is_dir():
+        raise OutputError("folder %s does not exist: create it or choose another --output" % output.parent)
+    if cfg.resume:
+        if not resume_file.is_file():
+            raise CheckpointError("--resume, but there is no resume file %s: start without --resume" % resume_file)
+        state = load_resume_state(resume_file, variant)  # type: Optional[Dict[str, Any]]
+    else:
+        state = None
+        if (output.exists() or resume_file.exists()) and not cfg.overwrite:
+            raise OutputError("%s exists: pass --resume to continue that run, --overwrite to start over, "
+                              "or choose another --output" % (output if output.exists() else resume_file))
+
+    world, rank, local_rank = _dist_info()
+    if world > 1 and cfg.batch_size % world:
+        raise UsageError("batch size %d does not split evenly over %d processes: use a multiple of %d"
+                         % (cfg.batch_size, world, world))
+    distributed = world > 1
+    if distributed and not dist.is_initialized():
+        dist.init_process_group("nccl" if cfg.device == "cuda" else "gloo")
+    device = torch.device("cuda", local_rank) if cfg.device == "cuda" else torch.device("cpu")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+
+    torch.manual_seed(cfg.seed)
+    model = create_model(variant)
+    if cfg.weights:
+        load_weights_into(model, cfg.weights)
+    model.to(device).train()
+    weights = cfg.loss_weights or default_loss_weights(card.output_unit)
+    loss_fn = BalancedLoss(value_range=card.depth_cap_units, weights=weights)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas),
+                                  weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma)
+    start_epoch, best_metric, best_epoch = 1, math.inf, 0
+    if state is not None:
+        model.load_state_dict(state["model"], strict=True)
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        start_epoch = int(state["epoch"]) + 1
+        best_metric = float(state.get("best_metric", math.inf))
+        best_epoch = int(state.get("best_epoch", 0))
+        if start_epoch > cfg.epochs:
+            raise UsageError("%s already finished epoch %d of %d: pass a larger --epochs to train on"
+                             % (resume_file, start_epoch - 1, cfg.epochs))
+    net = model
+    if distributed:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[local_rank] if device.type == "cuda" else None)
+
+    train_set = TrainingSet(data, train_idx, card, cfg.augment_config if cfg.augment else None, cfg.seed)
+    sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed) \
+        if distributed else None
+    gen = torch.Generator()
+    gen.manual_seed(cfg.seed)
+    loader = DataLoader(train_set, batch_size=cfg.batch_size // world, shuffle=sampler is None, sampler=sampler,
+                        num_workers=cfg.workers, generator=gen, drop_last=False,
+                        pin_memory=device.type == "cuda")
+    val_crop = cfg.val_crop if cfg.val_crop is not None else ("garg" if val_data.dataset == "kitti" else "none")
+    crop_mask((1, 1), val_crop)
+    cap_m = DEFAULT_CAP_M.get(card.dataset, card.depth_cap_m)
+
+    is_main = rank == 0
+    log = None
+    history = []  # type: List[Dict[str, Any]]
+    try:
+        if is_main:
+            log = open(log_file, "a" if cfg.resume else "w")
+            _log(log, {"event": "start", "time": time.time(), "variant": variant, "card": card.to_dict(),
+                       "train_pairs": len(train_idx), "val_pairs": len(val_data), "world_size": world,
+                       "start_epoch": start_epoch, "config": _config_dict(cfg),
+                       "loss_weights": asdict(weights), "meter_edge_version": __version__})
+        steps = len(loader)
+        for epoch in range(start_epoch, cfg.epochs + 1):
+            t0 = time.perf_counter()
+            train_set.set_epoch(epoch)
+            # Shuffle order from (seed, epoch) alone, so a resumed run sees the batches the
+            # uninterrupted run would have seen.
+            gen.manual_seed(cfg.seed * 1000003 + epoch)
+            if sampler is not None:
+                sampler.set_epoch(epoch)
+            net.train()
+            sums = torch.zeros(len(LOSS_TERMS) + 1, dtype=torch.float64)
+            for step, (x, y, m) in enumerate(loader, 1):
+                x, y, m = x.to(device, non_blocking=True), y.to(device, non_blocking=True), m.to(device)
+                terms = loss_fn(net(x), y, m)
+                if not torch.isfinite(terms["loss"]):
+                    # Stop before the optimizer spreads NaNs; the best checkpoint so far stays intact.
+                    raise UsageError("training diverged at epoch %d, step %d (loss %s): lower --lr (now %g)"
+                                     % (epoch, step, float(terms["loss"].detach()), cfg.lr))
+                optimizer.zero_grad(set_to_none=True)
+                terms["loss"].backward()
+                optimizer.step()
+                b = x.shape[0]
+                sums[:-1] += torch.tensor([float(terms[k].detach()) * b for k in LOSS_TERMS], dtype=torch.float64)
+                sums[-1] += b
+                if on_step is not None and is_main:
+                    on_step({"epoch": epoch, "epochs": cfg.epochs, "step": step, "steps": steps,
+                             **{k: float(terms[k].detach()) for k in LOSS_TERMS}})
+            if distributed:
+                dist.all_reduce(sums)
+            lr = optimizer.param_groups[0]["lr"]
+            scheduler.step()
+            train_terms = {k: float(sums[i] / sums[-1]) for i, k in enumerate(LOSS_TERMS)}
+            record = None
+            if is_main:
+                report = evaluate(val_data, TorchPredictor(card, model=model, device=device.type), cap_m=cap_m,
+                                  min_m=card.min_depth_m, crop=val_crop)
+                metric = report.mean["rmse_m"]
+                improved = metric < best_metric
+                if improved:
+                    best_metric, best_epoch = metric, epoch
+                    # Plain state dict in the official layout, CPU tensors, atomic: the authors'
+                    # code and every meter-edge command load it as is.
+                    save_atomic({k: v.detach().cpu() for k, v in model.state_dict().items()}, output)
+                save_atomic({"kind": RESUME_KIND, "variant": variant, "dataset": card.dataset, "epoch": epoch,
+                             "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                             "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                             "best_metric": best_metric, "best_epoch": best_epoch,
+                             "input_size": list(card.input_size), "meter_edge_version": __version__},
+                            resume_file)
+                record = {"event": "epoch", "epoch": epoch, "lr": lr, "train": train_terms,
+                          "samples": int(sums[-1]), "steps": steps, "world_size": world,
+                          "val": {k: report.mean[k] for k in ("rmse_m", "rel", "delta1", "delta2", "delta3",
+                                                               "rmse_log", "log10")},
+                          "val_images": report.evaluated, "best": improved, "best_epoch": best_epoch,
+                          "best_rmse_m": best_metric, "time_s": time.perf_counter() - t0}
+                history.append(record)
+                _log(log, record)
+                if on_epoch is not None:
+                    on_epoch(record)
+            if distributed:
+                dist.barrier()
+        if is_main:
+            _log(log, {"event": "end", "best_epoch": best_epoch, "best_rmse_m": best_metric,
+                       "output": str(output), "resume": str(resume_file)})
+    finally:
+        if log is not None:
+            log.close()
+        if distributed and dist.is_initialized():
+            dist.destroy_process_group()
+    return TrainResult(output, resume_file, log_file, best_epoch, best_metric,
+                       len(history), history, card, rank)
+
+
+def _test_card(dataset: str) -> ModelCard:
+    d = get_dataset(dataset)
+    return ModelCard(variant="test", dataset=d.name, input_size=(64, 64), interpolation=d.interpolation,
+                     normalization=d.normalization, output_unit=d.output_unit, depth_cap_m=d.depth_cap_m,
+                     min_depth_m=d.min_depth_m)
+
+
+def _config_dict(cfg: TrainConfig) -> Dict[str, Any]:
+    d = asdict(cfg)
+    return json.loads(json.dumps(d, default=str))
+
+
+def _log(f, record: Dict[str, Any]) -> None:
+    f.write(json.dumps(record, default=str) + "\n")
+    f.flush()

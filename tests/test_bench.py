@@ -1,0 +1,168 @@
+"""run_benchmark for real: a tiny exported model on onnxruntime CPU (host emulation), the torch
+backend, budgets that hold and budgets that do not, backend selection, statistics."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from meter_edge.bench import (BenchReport, choose_backend, emulation_threads, latency_stats, run_benchmark,
+                              write_report)
+from meter_edge.errors import BackendUnavailableError, BudgetExceededError, InputError, UsageError
+from meter_edge.targets import available_cores
+
+REPO = Path(__file__).resolve().parents[1]
+NANO_TOML = (REPO / "profiles" / "jetson-nano.toml").read_text()
+ALL_EPS = ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"]
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    """The "test" variant exported at 64x64 with random weights (speed does not depend on them)."""
+    from meter_edge.onnx_export import export_onnx
+
+    out = tmp_path_factory.mktemp("bench_model") / "tiny.onnx"
+    return export_onnx("test", dataset="nyu", random_init=True, input_size=(64, 64), output=out, gate=False).path
+
+
+def test_host_emulation_report(tiny_model):
+    r = run_benchmark("jetson-nano", model=tiny_model, runs=7, warmup=2)
+    assert isinstance(r, BenchReport)
+    assert r.threads == min(4, available_cores())
+    assert r.backend == "onnxruntime" and r.providers == ["CPUExecutionProvider"] and r.precision == "fp32"
+    assert r.emulated is True and "host figures, not device fps" in r.note and "jetson-nano" in r.note
+    assert (r.runs, r.warmup, r.input_shape) == (7, 2, [1, 3, 64, 64])
+    assert len(r.latencies_ms) == 7
+    lat = r.latency_ms
+    assert 0 < lat["min"] <= lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"]
+    assert r.fps == pytest.approx(1000.0 / lat["mean"], rel=1e-3)
+    assert r.memory_budget_mb == 2100 and r.within_budget and 20 < r.peak_rss_mb < 2100
+    assert r.torch_in_process is False  # the measured process is the device runtime
+    assert r.paper_fps is None  # no paper figure for the test variant at 64x64
+    m = r.model
+    assert m["variant"] == "test" and m["bytes"] == Path(tiny_model).stat().st_size
+    assert m["params"] > 0 and m["macs_g"] > 0 and m["macs_source"].startswith("counted")
+    assert r.trtexec.startswith("/usr/src/tensorrt/bin/trtexec --onnx=") and "--fp16 --workspace=525" in r.trtexec
+    d = r.to_dict()
+    for key in ("profile", "backend", "threads", "latency_ms", "fps", "peak_rss_mb", "memory_budget_mb",
+                "within_budget", "paper_fps", "emulated"):
+        assert key in d
+    assert set(d["latency_ms"]) >= {"mean", "p50", "p90", "p99"} and "latencies_ms" not in d
+    json.dumps(d)
+
+
+def test_threads_follow_the_profile_cores(tiny_model, tmp_path):
+    one = tmp_path / "one-core.toml"
+    one.write_text(NANO_TOML.replace("cores = 4 ", "cores = 1 "))
+    assert run_benchmark(one, model=tiny_model, runs=2, warmup=0).threads == 1
+    assert emulation_threads(4, 2) == 2 and emulation_threads(4, 16) == 4 and emulation_threads(6, 6) == 6
+    with pytest.raises(UsageError, match=r"--threads 99 is not in 1\.\."):
+        run_benchmark("host", model=tiny_model, runs=1, threads=99)
+
+
+def test_too_small_budget_fails(tiny_model, tmp_path):
+    with pytest.raises(BudgetExceededError, match=r"went over the 10 MB budget of profile jetson-nano during "
+                                                  r"model loading: choose a smaller variant"):
+        run_benchmark("jetson-nano", model=tiny_model, runs=3, memory_budget_mb=10)
+    small = tmp_path / "tiny-board.toml"
+    small.write_text(NANO_TOML.replace('name = "jetson-nano"', 'name = "tiny-board"')
+                     .replace("budget_mb = 2100", "budget_mb = 10"))
+    with pytest.raises(BudgetExceededError, match="over the 10 MB budget of profile tiny-board"):
+        run_benchmark(small, model=tiny_model, runs=3)
+
+
+def test_default_is_xxs_exported_once_into_the_cache(meter_home):
+    # No --model and no --variant: the paper's headline model, exported into $METER_EDGE_HOME/models.
+    r = run_benchmark("jetson-nano", runs=2, warmup=0)
+    path = Path(r.model["path"])
+    assert path.parent == Path(str(meter_home)) / "models" and path.name == "meter_xxs_nyu_192x256_fp32_random.onnx"
+    assert r.model["weights"] == "random init" and r.paper_fps == 23.2 and r.input_shape == [1, 3, 192, 256]
+    assert r.within_budget and r.torch_in_process is False
+    mtime = path.stat().st_mtime_ns
+    again = run_benchmark("jetson-nano", variant="xxs", dataset="nyu", runs=1, warmup=0)
+    assert again.model["path"] == str(path) and path.stat().st_mtime_ns == mtime  # reused, not re-exported
+
+
+def test_torch_backend_on_the_paper_model():
+    # XXS at NYU size: the paper's Nano figure and MACs come with it (random init unless cached).
+    r = run_benchmark("jetson-nano", variant="xxs", dataset="nyu", backend="torch", runs=2, warmup=1)
+    assert r.backend == "torch" and r.torch_in_process is True and r.input_shape == [1, 3, 192, 256]
+    assert r.paper_fps == 23.2
+    assert r.model["params"] == 713_464 and r.model["macs_paper_g"] == pytest.approx(0.186, abs=1e-3)
+    assert r.to_dict()["fps_vs_paper"] == pytest.approx(r.fps / 23.2, abs=1e-4)
+
+
+def test_torch_backend_reads_the_variant_from_the_card(tiny_model):
+    r = run_benchmark("host", model=tiny_model, backend="torch", runs=2, warmup=1)
+    assert r.backend == "torch" and r.model["variant"] == "test" and r.input_shape == [1, 3, 64, 64]
+    assert r.emulated and r.trtexec is None
+
+
+@pytest.mark.parametrize("kwargs,error,match", [
+    (dict(runs=0), UsageError, r"--runs must be at least 1, got 0"),
+    (dict(warmup=-1), UsageError, r"--warmup must be 0 or more"),
+    (dict(precision="fp16"), UsageError, r"--precision fp16 needs TensorRT"),
+    (dict(precision="int8"), UsageError, r"profile jetson-nano runs fp32, fp16, not int8"),
+    (dict(variant="xxs"), UsageError, r"either --model PATH or --variant"),
+    (dict(backend="tensorrt"), BackendUnavailableError, r"--backend tensorrt needs TensorRT's Python bindings"),
+    (dict(backend="coreml"), UsageError, r"unknown backend 'coreml'"),
+    (dict(memory_budget_mb=0), UsageError, r"memory budget must be a positive"),
+])
+def test_bad_arguments(tiny_model, kwargs, error, match):
+    if "tensorrt" in str(kwargs) and __import__("importlib").util.find_spec("tensorrt") is not None:
+        pytest.skip("TensorRT is installed here")
+    with pytest.raises(error, match=match):
+        run_benchmark("jetson-nano", model=tiny_model, **kwargs)
+
+
+def test_missing_model_and_nothing_to_run(tmp_path):
+    with pytest.raises(InputError, match=r"nope.onnx does not exist"):
+        run_benchmark("host", model=tmp_path / "nope.onnx")
+
+
+def test_backend_selection():
+    host = choose_backend("auto", on_jetson=False, tensorrt_importable=False, ort_providers=ALL_EPS)
+    assert (host.backend, host.providers) == ("onnxruntime", ("CPUExecutionProvider",))  # emulate on the CPU
+    jet = choose_backend("auto", on_jetson=True, tensorrt_importable=False, ort_providers=ALL_EPS)
+    assert jet.backend == "onnxruntime" and jet.providers == tuple(ALL_EPS)  # the py3.8 container: ORT TRT EP
+    native = choose_backend("auto", on_jetson=True, tensorrt_importable=True, ort_providers=["CPUExecutionProvider"])
+    assert native.backend == "tensorrt"
+    ort_on_jetson = choose_backend("onnxruntime", on_jetson=True, tensorrt_importable=True, ort_providers=ALL_EPS)
+    assert ort_on_jetson.backend == "onnxruntime" and ort_on_jetson.providers[0] == "TensorrtExecutionProvider"
+    cpu_jetson = choose_backend("auto", on_jetson=True, tensorrt_importable=False,
+                                ort_providers=["CPUExecutionProvider"])
+    assert cpu_jetson.providers == ("CPUExecutionProvider",) and "neither TensorRT" in cpu_jetson.reason
+    assert choose_backend("torch", on_jetson=True, tensorrt_importable=True, ort_providers=ALL_EPS).backend == "torch"
+    with pytest.raises(BackendUnavailableError, match="Dockerfile.jetson"):
+        choose_backend("tensorrt", on_jetson=True, tensorrt_importable=False, ort_providers=ALL_EPS)
+
+
+def test_latency_stats():
+    s = latency_stats([1.0, 2.0, 3.0, 4.0, 10.0])
+    assert s["mean"] == pytest.approx(4.0) and s["p50"] == pytest.approx(3.0)
+    assert s["p90"] == pytest.approx(7.6) and s["p99"] == pytest.approx(9.76)
+    assert (s["min"], s["max"]) == (1.0, 10.0)
+    with pytest.raises(UsageError):
+        latency_stats([])
+
+
+def test_write_report_is_atomic_json(tiny_model, tmp_path):
+    r = run_benchmark("host", model=tiny_model, runs=3, warmup=0)
+    out = write_report(r, tmp_path / "bench.json")
+    data = json.loads(out.read_text())
+    assert data["profile"] == "host" and len(data["latencies_ms"]) == 3
+    assert [p.name for p in tmp_path.iterdir()] == ["bench.json"]
+
+
+def test_device_modules_are_torch_free_and_py38():
+    code = ("import sys, meter_edge.bench, meter_edge.targets, meter_edge.runtime.tensorrt; "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+    vermin = Path(sys.executable).with_name("vermin")
+    files = [REPO / "meter_edge" / f for f in ("bench.py", "targets.py", "runtime/tensorrt.py", "cli/bench.py",
+                                               "cli/profiles.py")]
+    res = subprocess.run([str(vermin), "-t=3.8-", "--no-tips", "--violations"] + [str(f) for f in files],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr

@@ -1,0 +1,122 @@
+"""`meter-edge bench` and `meter-edge profiles` through CliRunner and, as a user types them, a subprocess."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from meter_edge.cli import app
+
+REPO = Path(__file__).resolve().parents[1]
+NANO_TOML = (REPO / "profiles" / "jetson-nano.toml").read_text()
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    """The "test" variant exported at 64x64 with random weights (speed does not depend on them)."""
+    from meter_edge.onnx_export import export_onnx
+
+    out = tmp_path_factory.mktemp("cli_bench_model") / "tiny.onnx"
+    return export_onnx("test", dataset="nyu", random_init=True, input_size=(64, 64), output=out, gate=False).path
+
+
+def _err(result) -> str:
+    return getattr(result, "stderr", "") or result.output
+
+
+def test_bench_subprocess_as_a_user_runs_it(tiny_model):
+    out = subprocess.run([sys.executable, "-m", "meter_edge", "bench", "--profile", "jetson-nano", "--model",
+                          str(tiny_model), "--runs", "5", "--json"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert d["profile"] == "jetson-nano" and d["backend"] == "onnxruntime" and d["emulated"] is True
+    assert d["runs"] == 5 and d["memory_budget_mb"] == 2100 and d["within_budget"] is True
+    assert set(d["latency_ms"]) >= {"mean", "p50", "p90", "p99"}
+    assert d["fps"] == pytest.approx(1000.0 / d["latency_ms"]["mean"], rel=1e-3)
+    assert d["threads"] >= 1 and d["peak_rss_mb"] > 0 and d["paper_fps"] is None
+
+
+def test_bench_human_output_and_report_file(tiny_model, tmp_path):
+    report = tmp_path / "bench.json"
+    res = runner.invoke(app, ["bench", "--profile", "jetson-tx1", "--model", str(tiny_model), "--runs", "3",
+                              "--warmup", "1", "--output", str(report)])
+    assert res.exit_code == 0, res.output
+    assert "[EMULATED: host figures, not device fps]" in res.output
+    assert "latency (ms)     mean" in res.output and "of 2100 MB budget: within budget" in res.output
+    assert "trtexec" in res.output
+    saved = json.loads(report.read_text())
+    assert saved["profile"] == "jetson-tx1" and len(saved["latencies_ms"]) == 3
+
+
+def test_bench_profile_path(tiny_model, tmp_path):
+    f = tmp_path / "two-core.toml"
+    f.write_text(NANO_TOML.replace('name = "jetson-nano"', 'name = "two-core"').replace("cores = 4 ", "cores = 1 "))
+    res = runner.invoke(app, ["bench", "--profile", str(f), "--model", str(tiny_model), "--runs", "2", "--json"])
+    assert res.exit_code == 0, res.output
+    d = json.loads(res.stdout)
+    assert d["profile"] == "two-core" and d["threads"] == 1
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--runs", "0"], "error: --runs must be at least 1, got 0"),
+    (["--memory-budget-mb", "10"], "error: peak memory"),
+    (["--profile", "jetson-xavier"], "error: unknown profile 'jetson-xavier'"),
+    (["--backend", "tensorrt"], "error: --backend tensorrt needs TensorRT's Python bindings"),
+    (["--precision", "fp16"], "error: --precision fp16 needs TensorRT"),
+])
+def test_bench_bad_input_is_one_line(tiny_model, args, message):
+    if "tensorrt" in args and __import__("importlib").util.find_spec("tensorrt") is not None:
+        pytest.skip("TensorRT is installed here")
+    base = ["bench", "--profile", "jetson-nano", "--model", str(tiny_model), "--runs", "2"]
+    res = runner.invoke(app, base + args)
+    assert res.exit_code == 2
+    err = _err(res)
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_bench_bad_profile_file_and_missing_model(tmp_path, tiny_model):
+    f = tmp_path / "neg.toml"
+    f.write_text(NANO_TOML.replace("cores = 4 ", "cores = -2 "))
+    res = runner.invoke(app, ["bench", "--profile", str(f), "--model", str(tiny_model)])
+    assert res.exit_code == 2 and "neg.toml: cpu.cores = -2 must be a positive integer" in _err(res)
+    res = runner.invoke(app, ["bench", "--profile", "host", "--model", str(tmp_path / "x.onnx")])
+    assert res.exit_code == 2 and "x.onnx does not exist" in _err(res)
+    res = runner.invoke(app, ["bench", "--profile", "host", "--model", str(tiny_model),
+                              "--output", str(tmp_path / "no" / "r.json")])
+    assert res.exit_code == 2 and "does not exist: create it" in _err(res)
+
+
+def test_bench_budget_failure_in_subprocess(tiny_model, tmp_path):
+    f = tmp_path / "ten-mb.toml"
+    f.write_text(NANO_TOML.replace("budget_mb = 2100", "budget_mb = 10"))
+    out = subprocess.run([sys.executable, "-m", "meter_edge", "bench", "--profile", str(f), "--model",
+                          str(tiny_model), "--runs", "2"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr.startswith("error: peak memory") and "over the 10 MB budget" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_profiles_list_and_show():
+    res = runner.invoke(app, ["profiles", "list", "--json"])
+    assert res.exit_code == 0
+    rows = {r["name"]: r for r in json.loads(res.stdout)}
+    assert rows["jetson-nano"]["memory_budget_mb"] == 2100 and rows["jetson-tx1"]["max_opset"] == 13
+    res = runner.invoke(app, ["profiles", "show", "jetson-nano", "--json"])
+    d = json.loads(res.stdout)
+    assert d["gpu"]["compute_capability"] == "5.3" and d["paper_fps"]["nyu"]["xxs"] == 23.2
+    res = runner.invoke(app, ["profiles", "show", "jetson-tx1"])
+    assert res.exit_code == 0 and "256 CUDA cores" in res.output and "paper fps nyu" in res.output
+    res = runner.invoke(app, ["profiles", "list"])
+    assert "jetson-nano-2gb" in res.output
+
+
+def test_profiles_show_errors(tmp_path):
+    res = runner.invoke(app, ["profiles", "show", "nano"])
+    assert res.exit_code == 2 and "unknown profile 'nano'" in _err(res)
+    f = tmp_path / "extra.toml"
+    f.write_text("foo = 1\n" + NANO_TOML)
+    res = runner.invoke(app, ["profiles", "show", str(f)])
+    assert res.exit_code == 2 and "extra.toml: unknown key 'foo' = 1" in _err(res)

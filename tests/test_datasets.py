@@ -1,0 +1,246 @@
+"""Dataset readers on ../shared/data and on small files each test writes."""
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from meter_edge.datasets import (FORMAT_NAMES, FORMATS, DepthDataset, nyu_raw_to_m, open_dataset, read_pgm16,
+                                 sun_depth_to_m)
+from meter_edge.errors import DataError, UsageError
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+RGBD = SHARED / "data" / "rgbd"
+
+
+def _raw(path):
+    return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+
+
+def _write_rgb(path, h=8, w=10, seed=0):
+    rgb = np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    return rgb
+
+
+def _write_depth(path, values):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), values)
+
+
+def _check_sample(s, shape=(480, 640)):
+    assert s.rgb.dtype == np.uint8 and s.rgb.shape == shape + (3,)
+    assert s.depth_m.dtype == np.float32 and s.depth_m.shape == shape
+    assert (s.depth_m >= 0).all() and np.isfinite(s.depth_m).all()
+
+
+# --- the shared sample data -------------------------------------------------------------------
+
+def test_icl_reads_all_43_frames_in_millimetres():
+    ds = open_dataset(RGBD / "icl_livingroom1", "icl")
+    assert isinstance(ds, DepthDataset) and len(ds) == 43
+    assert ds.names[:3] == ["00000", "00005", "00010"]
+    s = ds[0]
+    _check_sample(s)
+    raw = _raw(RGBD / "icl_livingroom1" / "depth" / "00000.png")
+    np.testing.assert_allclose(s.depth_m, raw.astype(np.float32) / 1000.0)
+    bgr = cv2.imread(str(RGBD / "icl_livingroom1" / "rgb" / "00000.jpg"))
+    np.testing.assert_array_equal(s.rgb, bgr[:, :, ::-1])          # RGB order
+    assert ds[-1].name == "00210"
+
+
+def test_redwood_tum_sun_nyu_raw_on_shared_data():
+    red = open_dataset(RGBD / "redwood", "redwood")
+    assert len(red) == 5
+    _check_sample(red[4])
+    np.testing.assert_allclose(red[4].depth_m, _raw(RGBD / "redwood" / "depth" / "00004.png") / 1000.0, rtol=1e-6)
+
+    tum = open_dataset(RGBD / "tum", "tum")
+    assert len(tum) == 1
+    s = tum[0]
+    _check_sample(s)
+    np.testing.assert_allclose(s.depth_m, _raw(RGBD / "tum" / "depth.png") / 5000.0, rtol=1e-6)
+
+    sun = open_dataset(RGBD / "sun", "sun")
+    s = sun[0]
+    _check_sample(s)
+    d = _raw(RGBD / "sun" / "depth.png").astype(np.int64)
+    y, x = np.argwhere(d > 0)[len(np.argwhere(d > 0)) // 2]
+    v = int(d[y, x])
+    assert s.depth_m[y, x] == pytest.approx((((v >> 3) | (v << 13)) & 0xFFFF) / 1000.0)
+    assert 0.3 < np.median(s.depth_m[s.depth_m > 0]) < 10          # an indoor scene in metres
+
+    nyu = open_dataset(RGBD / "nyu_raw", "nyu-raw")
+    s = nyu[0]
+    _check_sample(s)
+    valid = s.depth_m[s.depth_m > 0]
+    assert 0.5 < valid.min() and valid.max() < 10 and 0.5 < (s.depth_m > 0).mean() <= 1
+
+
+def test_sun_bit_rotation_by_hand():
+    mm = np.array([[1234, 0, 65535 >> 3]], dtype=np.uint32)
+    stored = (((mm << 3) | (mm >> 13)) & 0xFFFF).astype(np.uint16)
+    np.testing.assert_allclose(sun_depth_to_m(stored), mm / 1000.0, rtol=1e-6)
+
+
+def test_nyu_raw_formula_and_byte_order(tmp_path):
+    r = np.array([[0, 500, 1000], [1091, 2047, 1500]], dtype=np.uint16)
+    m = nyu_raw_to_m(r)
+    assert m[0, 1] == pytest.approx(351.3 / (1092.5 - 500))
+    assert m[1, 0] == pytest.approx(351.3 / 1.5)
+    assert m[1, 1] == 0 and m[1, 2] == 0           # 2047 = no measurement; >= 1092 is behind the camera
+    for order in (">u2", "<u2"):
+        p = tmp_path / ("d%s.pgm" % order[0].replace(">", "big").replace("<", "little"))
+        p.write_bytes(b"P5\n3 2\n65535\n" + r.astype(order).tobytes())
+        np.testing.assert_array_equal(read_pgm16(p), r)
+    bad = tmp_path / "trunc.pgm"
+    bad.write_bytes(b"P5\n3 2\n65535\n" + b"\x00" * 5)
+    with pytest.raises(DataError, match="trunc.pgm is truncated"):
+        read_pgm16(bad)
+
+
+# --- formats without shared data: files written here -----------------------------------------------
+
+def test_folder_with_depth_scale_and_npy(tmp_path):
+    rgb = _write_rgb(tmp_path / "rgb" / "a.png")
+    _write_rgb(tmp_path / "rgb" / "b.jpg", seed=1)
+    _write_rgb(tmp_path / "rgb" / "lonely.png", seed=2)              # no depth: not a pair
+    _write_depth(tmp_path / "depth" / "a.png", np.full((8, 10), 2500, np.uint16))
+    (tmp_path / "depth").mkdir(exist_ok=True)
+    np.save(str(tmp_path / "depth" / "b.npy"), np.full((8, 10), 1.5, np.float32))
+    ds = open_dataset(tmp_path, "folder")
+    assert ds.names == ["a", "b"]
+    s = ds[0]
+    np.testing.assert_array_equal(s.rgb, rgb)
+    np.testing.assert_allclose(s.depth_m, 2.5)
+    assert ds[1].depth_m[0, 0] == pytest.approx(1.5 / 1000.0)      # default scale: 1000 per metre
+    ds = open_dataset(tmp_path, "folder", depth_scale=1.0)
+    assert ds[1].depth_m[0, 0] == pytest.approx(1.5)
+    assert ds[0].depth_m[0, 0] == pytest.approx(2500.0)
+
+
+def test_tum_sequence_associates_by_timestamp(tmp_path):
+    for t in ("1.000", "2.000", "3.000"):
+        _write_rgb(tmp_path / "rgb" / ("%s.png" % t))
+    for t, v in (("1.010", 5000), ("2.100", 10000), ("2.995", 15000)):
+        _write_depth(tmp_path / "depth" / ("%s.png" % t), np.full((8, 10), v, np.uint16))
+    (tmp_path / "rgb.txt").write_text("# color images\n1.000 rgb/1.000.png\n2.000 rgb/2.000.png\n3.000 rgb/3.000.png\n")
+    (tmp_path / "depth.txt").write_text("1.010 depth/1.010.png\n2.100 depth/2.100.png\n2.995 depth/2.995.png\n")
+    ds = open_dataset(tmp_path, "tum")
+    assert ds.names == ["1.000", "3.000"]                  # 2.000 has no depth within 0.02 s
+    assert ds[0].depth_m[0, 0] == pytest.approx(1.0) and ds[1].depth_m[0, 0] == pytest.approx(3.0)
+
+
+def test_nyu_mat_through_h5py(tmp_path):
+    h5py = pytest.importorskip("h5py")
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (2, 6, 8, 3), dtype=np.uint8)       # (N, H, W, 3)
+    depth = rng.uniform(0.5, 9.0, (2, 6, 8)).astype(np.float32)
+    with h5py.File(str(tmp_path / "nyu_depth_v2_labeled.mat"), "w") as f:
+        f["images"] = rgb.transpose(0, 3, 2, 1)                      # MATLAB v7.3 layout: (N, 3, W, H)
+        f["depths"] = depth.transpose(0, 2, 1)                       # (N, W, H)
+    ds = open_dataset(tmp_path, "nyu-mat")
+    assert len(ds) == 2
+    np.testing.assert_array_equal(ds[1].rgb, rgb[1])
+    np.testing.assert_array_equal(ds[1].depth_m, depth[1])
+    sub = open_dataset(tmp_path / "nyu_depth_v2_labeled.mat", "nyu-mat", indices=[1])
+    assert len(sub) == 1 and sub.names == ["00001"]
+    with pytest.raises(DataError, match="index 5 is outside"):
+        open_dataset(tmp_path, "nyu-mat", indices=[5])
+    (tmp_path / "other.mat").write_bytes(b"MATLAB 5.0 not hdf5")
+    with pytest.raises(DataError, match="other.mat is not a readable MATLAB v7.3/HDF5 file"):
+        open_dataset(tmp_path / "other.mat", "nyu-mat")
+
+
+def test_nyu_csv_densedepth_layout(tmp_path):
+    data = tmp_path / "data"
+    _write_rgb(data / "nyu2_train" / "scene_a" / "1.jpg")
+    _write_depth(data / "nyu2_train" / "scene_a" / "1.png", np.full((8, 10), 51, np.uint8))       # 8-bit: /255*10
+    _write_rgb(data / "nyu2_test" / "00000_colors.png")
+    _write_depth(data / "nyu2_test" / "00000_depth.png", np.full((8, 10), 3210, np.uint16))      # 16-bit: mm
+    (data / "nyu2_train.csv").write_text("data/nyu2_train/scene_a/1.jpg,data/nyu2_train/scene_a/1.png\n")
+    (data / "nyu2_test.csv").write_text("data/nyu2_test/00000_colors.png,data/nyu2_test/00000_depth.png\n\n")
+    train = open_dataset(data / "nyu2_train.csv", "nyu-csv")
+    assert train[0].depth_m[0, 0] == pytest.approx(51 / 255 * 10)
+    test = open_dataset(data / "nyu2_test.csv", "nyu-csv")
+    assert test[0].depth_m[0, 0] == pytest.approx(3.21)
+    with pytest.raises(DataError, match="holds 2 CSV files"):
+        open_dataset(data, "nyu-csv")
+    (data / "broken.csv").write_text("only_one_column.jpg\n")
+    with pytest.raises(DataError, match="broken.csv line 1 is not 'rgb,depth'"):
+        open_dataset(data / "broken.csv", "nyu-csv")
+
+
+def test_kitti_both_list_styles(tmp_path):
+    drive = "2011_09_26/2011_09_26_drive_0002_sync"
+    _write_rgb(tmp_path / drive / "image_02" / "data" / "0000000069.png", 12, 40)
+    _write_rgb(tmp_path / drive / "image_03" / "data" / "0000000069.png", 12, 40, seed=3)
+    gt = np.zeros((12, 40), np.uint16)
+    gt[6:, ::3] = 256 * 20 + 128                                    # 20.5 m, sparse like LiDAR
+    _write_depth(tmp_path / "gt" / "train" / "2011_09_26_drive_0002_sync" / "proj_depth" / "groundtruth" /
+                 "image_02" / "0000000069.png", gt)
+    bts = tmp_path / "eigen_test_files_with_gt.txt"
+    bts.write_text("%s/image_02/data/0000000069.png train/2011_09_26_drive_0002_sync/proj_depth/groundtruth/"
+                   "image_02/0000000069.png 721.5377\n%s/image_03/data/0000000069.png None 721.5377\n" % (drive, drive))
+    ds = open_dataset(tmp_path, "kitti", list_file=bts, depth_root=tmp_path / "gt")
+    assert len(ds) == 1 and ds.dataset == "kitti"
+    s = ds[0]
+    assert s.depth_m[6, 0] == pytest.approx(20.5) and s.depth_m[0, 0] == 0 and s.depth_m[6, 1] == 0
+    mono = tmp_path / "test_files.txt"
+    mono.write_text("%s 69 l\n" % drive)
+    ds2 = open_dataset(mono, "kitti", depth_root=tmp_path / "gt")
+    np.testing.assert_array_equal(ds2[0].depth_m, s.depth_m)
+    np.testing.assert_array_equal(ds2[0].rgb, s.rgb)
+    with pytest.raises(DataError, match="holds 2 .txt file lists"):
+        open_dataset(tmp_path, "kitti")
+
+
+# --- bad input: one line naming the file -------------------------------------------------------
+
+def test_missing_and_empty_folders(tmp_path):
+    with pytest.raises(DataError, match="data path .*nowhere does not exist"):
+        open_dataset(tmp_path / "nowhere", "icl")
+    (tmp_path / "rgb").mkdir()
+    (tmp_path / "depth").mkdir()
+    with pytest.raises(DataError, match="no RGB-D pairs in .*: expected rgb/ and depth/"):
+        open_dataset(tmp_path, "icl")
+    with pytest.raises(DataError, match="no RGB-D pairs"):
+        open_dataset(tmp_path, "sun")
+
+
+def test_size_mismatch_names_both_files(tmp_path):
+    _write_rgb(tmp_path / "rgb" / "0.jpg", 8, 10)
+    _write_depth(tmp_path / "depth" / "0.png", np.full((4, 5), 1000, np.uint16))
+    ds = open_dataset(tmp_path, "icl")
+    with pytest.raises(DataError, match=r"0.jpg is 10x8 but its depth .*0.png is 5x4"):
+        ds[0]
+
+
+def test_wrong_depth_dtype_and_colour_depth(tmp_path):
+    _write_rgb(tmp_path / "rgb" / "0.jpg")
+    _write_depth(tmp_path / "depth" / "0.png", np.full((8, 10), 100, np.uint8))
+    with pytest.raises(DataError, match=r"0.png has dtype uint8: this format stores uint16 depth"):
+        open_dataset(tmp_path, "icl")[0]
+    _write_rgb(tmp_path / "depth" / "0.png")                           # a colour image in depth/
+    with pytest.raises(DataError, match=r"0.png has shape \(8, 10, 3\): expected a single-channel"):
+        open_dataset(tmp_path, "folder")[0]
+
+
+def test_corrupt_files_are_named(tmp_path):
+    (tmp_path / "rgb").mkdir()
+    (tmp_path / "depth").mkdir()
+    (tmp_path / "rgb" / "0.jpg").write_bytes(b"not a jpeg")
+    _write_depth(tmp_path / "depth" / "0.png", np.full((8, 10), 1000, np.uint16))
+    with pytest.raises(DataError, match=r"image .*0.jpg cannot be read"):
+        open_dataset(tmp_path, "icl")[0]
+
+
+def test_unknown_format_and_option():
+    with pytest.raises(UsageError, match="unknown dataset format 'nyuv3': choose one of folder, icl"):
+        open_dataset(RGBD / "icl_livingroom1", "nyuv3")
+    with pytest.raises(UsageError, match="format sun does not take depth_scale"):
+        open_dataset(RGBD / "sun", "sun", depth_scale=1000)
+    assert set(FORMAT_NAMES) == {"folder", "icl", "redwood", "tum", "sun", "nyu-raw", "nyu-mat", "nyu-csv", "kitti"}
+    assert all(f.help for f in FORMATS.values())

@@ -1,0 +1,174 @@
+"""`meter-edge eval` and meter_edge.evaluate: the real checkpoint, ONNX runtime and torch paths."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from meter_edge.cli import app
+from meter_edge.errors import UsageError
+from meter_edge.evaluate import evaluate_model
+from meter_edge.paper import PAPER_ACCURACY, paper_accuracy
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+ICL = SHARED / "data" / "rgbd" / "icl_livingroom1"
+NYU_XXS = SHARED / "weights" / "build_model_best_nyu_xxs"
+KITTI_XXS = SHARED / "weights" / "build_model_best_kitti_xxs"
+RECORDED = REPO / "benchmarks" / "eval_icl.json"
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def nyu_onnx(tmp_path_factory):
+    onnx_export = pytest.importorskip("meter_edge.onnx_export")
+    out = tmp_path_factory.mktemp("onnx") / "nyu_xxs.onnx"
+    onnx_export.export_onnx("xxs", dataset="nyu", weights=str(NYU_XXS), output=out, gate=False)
+    return out
+
+
+def test_paper_table_is_the_spec():
+    spec = json.loads((SHARED / "spec" / "paper_results.json").read_text())["accuracy"]
+    assert PAPER_ACCURACY == spec
+    assert paper_accuracy("xxs", "nyu") == {"rmse_m": 0.580, "rel": 0.174, "delta1": 0.744}
+    assert paper_accuracy("test", "nyu") is None
+
+
+@pytest.mark.parametrize("median", [False, True])
+def test_onnx_eval_on_icl_reproduces_the_recorded_figures(nyu_onnx, median):
+    args = ["eval", "--data", str(ICL), "--format", "icl", "--model", str(nyu_onnx), "--json"]
+    r = runner.invoke(app, args + (["--median-scaling"] if median else []))
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.stdout)
+    assert rep["evaluated"] == 43 and rep["skipped"] == 0 and len(rep["per_image"]) == 43
+    assert rep["protocol"]["cap_m"] == 10.0 and rep["protocol"]["crop"] == "none"
+    assert rep["protocol"]["median_scaling"] is median
+    assert rep["model"]["runtime"] == "onnxruntime" and rep["model"]["variant"] == "xxs"
+    assert rep["paper"] == {"rmse_m": 0.580, "rel": 0.174, "delta1": 0.744}
+    recorded = json.loads(RECORDED.read_text())["runs"][1 if median else 0]
+    assert recorded["protocol"]["median_scaling"] is median and recorded["evaluated"] == 43
+    for k, v in recorded["mean"].items():
+        assert rep["mean"][k] == pytest.approx(v, abs=1e-4), k
+    # the mean is the mean of the per-image rows
+    assert rep["mean"]["rmse_m"] == pytest.approx(np.mean([row["rmse_m"] for row in rep["per_image"]]))
+    if median:
+        assert rep["mean"]["delta1"] > 0.75 and rep["mean"]["rel"] < 0.2
+        assert all(0.1 < row["scale"] < 1.0 for row in rep["per_image"])   # the model overestimates ICL
+    else:
+        assert rep["mean"]["rel"] > 0.5
+
+
+def test_torch_and_onnx_paths_agree(nyu_onnx):
+    a = evaluate_model(ICL, "icl", model=nyu_onnx, limit=4)
+    b = evaluate_model(ICL, "icl", variant="xxs", weights=NYU_XXS, limit=4)
+    assert b.model["runtime"] == "torch" and b.model["checkpoint"] == "nyu-xxs"   # identified by hash
+    for ra, rb in zip(a.per_image, b.per_image):
+        assert ra["name"] == rb["name"]
+        assert ra["rmse_m"] == pytest.approx(rb["rmse_m"], abs=1e-4)
+        assert ra["delta1"] == pytest.approx(rb["delta1"], abs=1e-3)
+
+
+def test_eval_with_an_onnx_model_never_imports_torch(nyu_onnx):
+    code = ("import sys\nfrom meter_edge.cli import main\n"
+            "sys.argv = ['meter-edge', 'eval', '--data', %r, '--format', 'icl', '--model', %r, '--limit', '2']\n"
+            "try:\n    main()\nexcept SystemExit as e:\n    code = e.code\n"
+            "sys.stderr.write('TORCH=%%s CODE=%%s\\n' %% ('torch' in sys.modules, code))\n" % (str(ICL), str(nyu_onnx)))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(REPO))
+    assert "TORCH=False CODE=0" in r.stderr, r.stderr
+    assert "RMSE (m)" in r.stdout
+
+
+def test_human_output_and_the_command_as_a_user_types_it():
+    r = subprocess.run([sys.executable, "-m", "meter_edge", "eval", "--data", "../shared/data/rgbd/icl_livingroom1",
+                        "--format", "icl", "--variant", "xxs",
+                        "--weights", "../shared/weights/build_model_best_nyu_xxs",
+                        "--limit", "2"], capture_output=True, text=True, cwd=str(REPO))
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    assert "METER-xxs (nyu card, torch" in out and "2 images evaluated" in out
+    assert "protocol: cap 10 m, min 0.001 m, crop none, no median scaling" in out
+    assert "paper (NYU Depth v2 test (654 images, cap 10 m))" in out
+    row = next(l for l in out.splitlines() if l.startswith("RMSE (m)"))
+    assert row.split()[-1] == "0.580" and float(row.split()[2]) > 1.0
+
+
+def test_per_image_files(nyu_onnx, tmp_path):
+    csv_path = tmp_path / "rows.csv"
+    r = runner.invoke(app, ["eval", "--data", str(ICL), "--format", "icl", "--model", str(nyu_onnx), "--limit", "3",
+                            "--median-scaling", "--per-image", str(csv_path)])
+    assert r.exit_code == 0, r.output
+    lines = csv_path.read_text().splitlines()
+    assert lines[0].split(",")[:4] == ["name", "skipped", "valid_pixels", "rmse_m"] and lines[0].endswith("scale")
+    assert [l.split(",")[0] for l in lines[1:]] == ["00000", "00005", "00010"]
+    assert int(lines[1].split(",")[2]) == int((cv2.imread(str(ICL / "depth" / "00000.png"), -1) > 1).sum())
+    r = runner.invoke(app, ["eval", "--data", str(ICL), "--format", "icl", "--model", str(nyu_onnx), "--limit", "1",
+                            "--per-image", str(csv_path)])
+    assert r.exit_code == 2 and "rows.csv exists: choose another --per-image path or pass --overwrite" in r.stderr
+    js = tmp_path / "rows.json"
+    r = runner.invoke(app, ["eval", "--data", str(ICL), "--format", "icl", "--model", str(nyu_onnx), "--limit", "1",
+                            "--per-image", str(js)])
+    assert r.exit_code == 0 and json.loads(js.read_text())["per_image"][0]["name"] == "00000"
+
+
+def test_kitti_defaults_crop_cap_and_paper_row(tmp_path):
+    # one synthetic KITTI-shaped pair (375x1242, sparse LiDAR-like ground truth) in the BTS list layout
+    rgb = np.random.default_rng(0).integers(0, 256, (375, 1242, 3), dtype=np.uint8)
+    (tmp_path / "img").mkdir()
+    (tmp_path / "gt").mkdir()
+    cv2.imwrite(str(tmp_path / "img" / "0.png"), rgb)
+    gt = np.zeros((375, 1242), np.uint16)
+    gt[120:, ::4] = 256 * 15                                   # 15 m, also above the Garg crop (row 153)
+    cv2.imwrite(str(tmp_path / "gt" / "0.png"), gt)
+    (tmp_path / "list.txt").write_text("img/0.png gt/0.png 721.5377\n")
+    rep = evaluate_model(tmp_path / "list.txt", "kitti", weights=KITTI_XXS)
+    assert rep.model["dataset"] == "kitti" and rep.model["checkpoint"] == "kitti-xxs"
+    assert rep.protocol["crop"] == "garg" and rep.protocol["cap_m"] == 80.0
+    assert rep.paper == {"rmse_m": 5.157, "rel": 0.156, "delta1": 0.782}
+    inside = (371 - 153) * len(range(0, 1242, 4)[11:300])   # Garg rows x the sampled columns in 44..1196
+    assert rep.per_image[0]["valid_pixels"] == inside
+    full = evaluate_model(tmp_path / "list.txt", "kitti", weights=KITTI_XXS, crop="none")
+    assert full.per_image[0]["valid_pixels"] == (375 - 120) * len(range(0, 1242, 4))
+
+
+@pytest.mark.parametrize("kwargs,msg", [
+    (dict(), "give either --model FILE.onnx or --variant V --weights CHECKPOINT"),
+    (dict(model="a.onnx", weights="nyu-xxs"), "exactly one"),
+    (dict(model="missing.onnx"), "model missing.onnx does not exist"),
+    (dict(model="m.onnx", variant="xxs"), "--variant goes with --weights"),
+    (dict(weights=str(NYU_XXS), dataset="kitti"), "official nyu-xxs checkpoint: pass --dataset nyu"),
+    (dict(weights=str(NYU_XXS), variant="s"), "official nyu-xxs checkpoint: pass --variant xxs"),
+    (dict(weights=str(NYU_XXS), crop="middle"), "unknown crop 'middle'"),
+])
+def test_bad_arguments(kwargs, msg):
+    with pytest.raises(UsageError, match=msg.replace("(", r"\(").replace(")", r"\)")):
+        evaluate_model(ICL, "icl", limit=1, **kwargs)
+
+
+def test_non_official_checkpoint_needs_a_variant(tmp_path):
+    torch = pytest.importorskip("torch")
+    from meter_edge.model import create_model
+
+    path = tmp_path / "mine.pt"
+    torch.save(create_model("xxs").state_dict(), str(path))
+    with pytest.raises(UsageError, match="mine.pt is not an official checkpoint: pass --variant"):
+        evaluate_model(ICL, "icl", weights=path, limit=1)
+    rep = evaluate_model(ICL, "icl", weights=path, variant="xxs", limit=1)
+    assert rep.model["dataset"] == "nyu" and rep.evaluated == 1 and rep.model["input_size"] == [192, 256]
+    rep = evaluate_model(ICL, "icl", weights=path, variant="xxs", limit=1, input_size="64x64")
+    assert rep.model["input_size"] == [64, 64]
+    with pytest.raises(UsageError, match="--input-size goes with --weights"):
+        evaluate_model(ICL, "icl", model=path, input_size="64x64", limit=1)
+
+
+def test_cli_errors_are_one_line():
+    r = runner.invoke(app, ["eval", "--data", "/nonexistent/icl", "--format", "icl", "--weights", "nyu-xxs"])
+    assert r.exit_code == 2 and r.stderr.strip() == "error: data path /nonexistent/icl does not exist"
+    r = runner.invoke(app, ["eval", "--data", str(ICL), "--format", "icl", "--weights", "nyu-xxs", "--limit", "1"])
+    assert r.exit_code == 2 and "official checkpoint nyu-xxs is not cached" in r.stderr   # isolated empty cache
+    assert len(r.stderr.strip().splitlines()) == 1
+    r = runner.invoke(app, ["eval", "--data", str(ICL), "--format", "pgm"])
+    assert r.exit_code == 2 and "Invalid value for '--format'" in r.output

@@ -1,0 +1,182 @@
+"""The equivalence gate's comparison rule, report and io files (numpy only), and the gate
+failing on a deliberately perturbed graph (real onnxruntime session, real checkpoint)."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from meter_edge import gate
+from meter_edge.cards import official_card
+from meter_edge.errors import InputError, UsageError
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+NYU_XXS = SHARED / "weights" / "build_model_best_nyu_xxs"
+NYU_IMAGE = SHARED / "data" / "images" / "nyu_test" / "1_image.png"
+
+
+def test_element_fails_only_when_it_exceeds_both_tolerances():
+    ref = np.array([100.0, 100.0, 1.0, 0.0], np.float32)
+    tol = gate.Tolerance(atol=0.5, rtol=0.01)
+    # +0.9 at 100: beyond atol, within rtol (1.0) -> passes; +0.4 at 1: beyond rtol, within atol -> passes
+    ok = gate.compare_arrays(ref + np.array([0.9, 0.0, 0.4, 0.0], np.float32), ref, tol)
+    assert ok.passed and bool(ok) and ok.failed == 0
+    # +2 at 100 exceeds atol 0.5 and rtol*100 = 1 -> fails; 0.6 at 0 exceeds atol and 0 -> fails
+    bad = gate.compare_arrays(ref + np.array([2.0, 0.0, 0.0, 0.6], np.float32), ref, tol)
+    assert not bad.passed and bad.failed == 2 and bad.total == 4
+    assert bad.max_abs == pytest.approx(2.0)
+    assert bad.mean_abs == pytest.approx(2.6 / 4, rel=1e-6)
+    assert bad.median_abs == pytest.approx(0.3, rel=1e-6)
+    assert bad.max_rel == float("inf")                       # 0.6 against a zero reference
+    assert bad.median_rel == pytest.approx((0.0 + 0.02) / 2, rel=1e-6)
+
+
+def test_minimum_passing_tolerances_are_exact():
+    ref = np.array([10.0, 200.0, 3.0], np.float64)
+    act = ref + np.array([0.5, 1.0, 0.03])
+    tol = gate.Tolerance(atol=0.1, rtol=0.001)
+    rep = gate.compare_arrays(act, ref, tol)
+    # at rtol 1e-3 every element is beyond rtol*|b|, so atol must cover the largest error (1.0)
+    assert rep.min_atol == pytest.approx(1.0)
+    # at atol 0.1 the failing ones are 0.5/10 and 1/200: rtol must reach 0.05
+    assert rep.min_rtol == pytest.approx(0.05)
+    assert gate.compare_arrays(act, ref, gate.Tolerance(rep.min_atol, 0.001)).passed
+    assert gate.compare_arrays(act, ref, gate.Tolerance(0.1, rep.min_rtol)).passed
+    assert not gate.compare_arrays(act, ref, gate.Tolerance(0.99 * rep.min_atol, 0.001)).passed
+    assert not gate.compare_arrays(act, ref, gate.Tolerance(0.1, 0.99 * rep.min_rtol)).passed
+
+
+def test_shape_mismatch_and_nan_fail_every_element():
+    ref = np.ones((1, 1, 4, 4), np.float32)
+    assert gate.compare_arrays(np.ones((1, 1, 4, 5)), ref, gate.Tolerance(1, 1)).failed == 16
+    act = ref.copy()
+    act[0, 0, 0, 0] = np.nan
+    rep = gate.compare_arrays(act, ref, gate.Tolerance(1e9, 1e9))
+    assert rep.failed == 1 and rep.max_abs == float("inf")
+
+
+def test_default_tolerances_and_overrides():
+    assert gate.resolve_tolerance("fp32") == gate.Tolerance(1e-2, 1e-3)
+    assert gate.resolve_tolerance("fp16") == gate.Tolerance(1.0, 1e-2)
+    assert gate.resolve_tolerance("fp32", atol=0.5) == gate.Tolerance(0.5, 1e-3)
+    with pytest.raises(UsageError, match="tolerances must be >= 0"):
+        gate.resolve_tolerance("fp32", rtol=-1)
+
+
+def test_report_table_json_and_failure_message():
+    card = official_card("xxs", "nyu")
+    ref = np.full((1, 1, 2, 2), 300.0, np.float32)
+    cases = [("random seed=0", np.zeros((1, 3, 192, 256), np.float32), False),
+             ("room.png", np.zeros((1, 3, 192, 256), np.float32), True)]
+    rep = gate.compare_cases(cases, [ref, ref + 5.0], [ref, ref], gate.Tolerance(0.01, 0.001), precision="fp32",
+                             card=card)
+    assert not rep.passed
+    table = rep.format_table()
+    assert "atol=0.01 rtol=0.001" in table and "FAIL" in table and "gate FAILED" in table
+    d = json.loads(json.dumps(rep.to_dict()))
+    assert d["passed"] is False and d["outputs"][1]["failed"] == 4 and d["outputs"][0]["passed"] is True
+    err = gate.GateFailedError(rep, "out.onnx")
+    assert "room.png/depth max abs error 5" in str(err) and "nothing written to out.onnx" in str(err)
+    assert "\n" not in str(err) and err.exit_code == 1
+
+
+def test_fp16_report_has_depth_metrics_on_real_images_only():
+    card = official_card("xxs", "nyu")
+    ref = np.full((1, 1, 4, 4), 200.0, np.float32)            # 2 m
+    cases = [("random seed=0", None, False), ("a.png", None, True)]
+    rep = gate.compare_cases(cases, [ref * 2, ref * 1.1], [ref, ref], gate.Tolerance(1.0, 0.5), precision="fp16",
+                             card=card)
+    assert rep.depth_metrics_images == 1
+    assert rep.depth_metrics["rel"] == pytest.approx(0.1, rel=1e-5)
+    assert rep.depth_metrics["rmse_m"] == pytest.approx(0.2, rel=1e-5)
+    assert rep.depth_metrics["delta1"] == 1.0
+
+
+def test_gate_inputs_are_seeded_and_follow_the_card(tmp_path):
+    nyu = official_card("xxs", "nyu").with_overrides(input_size=(64, 64))
+    a = gate.make_gate_inputs(nyu, seeds=(0, 1), images=[NYU_IMAGE])
+    b = gate.make_gate_inputs(nyu, seeds=(0, 1), images=[NYU_IMAGE])
+    assert [c[0] for c in a] == ["random seed=0", "random seed=1", "1_image.png"]
+    assert [c[2] for c in a] == [False, False, True]
+    np.testing.assert_array_equal(a[0][1], b[0][1])
+    assert not np.array_equal(a[0][1], a[1][1])
+    assert a[0][1].shape == (1, 3, 64, 64) and a[0][1].dtype == np.float32
+    assert abs(float(a[0][1].std()) - 1.0) < 0.05               # N(0, 1) for standardized input
+    assert abs(float(a[2][1].mean())) < 1e-3                     # a standardized real image
+    kitti = official_card("xxs", "kitti").with_overrides(input_size=(64, 64))
+    k = gate.make_gate_inputs(kitti, seeds=(3,), batch=2, use_bundled=False)
+    assert k[0][1].shape == (2, 3, 64, 64) and 0.0 <= k[0][1].min() and k[0][1].max() < 1.0
+
+
+def test_io_file_round_trip_and_bad_files(tmp_path):
+    card = official_card("xxs", "nyu")
+    cases = [("random seed=0", np.arange(6, dtype=np.float32).reshape(1, 1, 2, 3), False)]
+    outs = [np.ones((1, 1, 2, 2), np.float32)]
+    p = gate.save_io(tmp_path / "io.npz", cases, outs, card, ["CPUExecutionProvider"])
+    got_cases, got_outs, meta = gate.load_io(p)
+    assert got_cases[0][0] == "random seed=0" and got_cases[0][2] is False
+    np.testing.assert_array_equal(got_cases[0][1], cases[0][1])
+    np.testing.assert_array_equal(got_outs[0], outs[0])
+    assert meta["card"]["variant"] == "xxs" and meta["providers"] == ["CPUExecutionProvider"]
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["io.npz"]      # no temp file left
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(InputError, match="is not a meter-edge io file"):
+        gate.load_io(junk)
+    with pytest.raises(InputError, match="does not exist"):
+        gate.load_io(tmp_path / "missing.npz")
+    with pytest.raises(UsageError, match="does not exist: create it"):
+        gate.save_io(tmp_path / "nope" / "io.npz", cases, outs, card)
+
+
+@pytest.fixture(scope="module")
+def xxs_model(tmp_path_factory):
+    from meter_edge.onnx_export import export_onnx
+
+    out = tmp_path_factory.mktemp("gate") / "xxs.onnx"
+    return export_onnx("xxs", weights=str(NYU_XXS), output=out, gate=False).path
+
+
+def _perturb_one_conv(src: Path, dst: Path, factor: float = 1.01) -> None:
+    import onnx
+    from onnx import numpy_helper
+
+    m = onnx.load(str(src))
+    conv = next(n for n in m.graph.node if n.op_type == "Conv")
+    init = next(t for t in m.graph.initializer if t.name == conv.input[1])
+    w = numpy_helper.to_array(init).copy()
+    w.flat[0] *= factor                                      # one weight of the first conv, +1 %
+    init.CopyFrom(numpy_helper.from_array(w, init.name))
+    onnx.save(m, str(dst))
+
+
+def test_gate_passes_on_the_export_and_fails_on_a_perturbed_graph(xxs_model, tmp_path):
+    from meter_edge.model import create_model
+    from meter_edge.onnx_export import torch_reference_fn
+
+    card = official_card("xxs", "nyu")
+    cases = gate.make_gate_inputs(card, seeds=(0,), images=[NYU_IMAGE])
+    ref = torch_reference_fn(create_model("xxs", weights=str(NYU_XXS)))
+    tol = gate.resolve_tolerance("fp32")
+    good = gate.run_gate(xxs_model, ref, cases, tol, card=card)
+    assert good.passed and good.providers == ["CPUExecutionProvider"]
+    assert max(o.max_abs for o in good.outputs) < 2e-3         # measured ~3e-4 cm
+    bad_path = tmp_path / "perturbed.onnx"
+    _perturb_one_conv(xxs_model, bad_path)
+    bad = gate.run_gate(bad_path, ref, cases, tol, card=card)
+    assert not bad.passed
+    assert all(o.failed > 0 for o in bad.outputs)
+    assert min(o.max_abs for o in bad.outputs) > 10 * tol.atol  # misses by orders of magnitude
+
+
+def test_check_model_reruns_the_gate_and_compares_io(xxs_model, tmp_path):
+    res = gate.check_model(xxs_model, weights=str(NYU_XXS), images=[NYU_IMAGE], save_io_path=tmp_path / "h.npz")
+    assert res.passed and res.compared and len(res.reports) == 1 and res.saved_io == tmp_path / "h.npz"
+    back = gate.check_model(xxs_model, weights=str(NYU_XXS), load_io_path=tmp_path / "h.npz")
+    assert back.passed and len(back.reports) == 2
+    assert all(o.max_abs == 0.0 for o in back.reports[0].outputs)   # same machine, same provider
+    with pytest.raises(UsageError, match="is not the checkpoint"):
+        gate.check_model(xxs_model, weights=str(SHARED / "weights" / "build_model_best_kitti_xxs"))
+    with pytest.raises(UsageError, match="contradict"):
+        gate.check_model(xxs_model, save_io_path=tmp_path / "a.npz", load_io_path=tmp_path / "h.npz")

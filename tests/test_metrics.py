@@ -1,0 +1,123 @@
+"""The paper's metrics against values worked out by hand."""
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from meter_edge.errors import UsageError
+from meter_edge.metrics import (CROPS, METRIC_NAMES, compute_errors, crop_mask, image_metrics, mean_metrics,
+                                valid_mask)
+
+REPO = Path(__file__).resolve().parents[1]
+
+# gt 1, 2, 4, 8 m; pred 1, 2.5, 2, 8 m: errors 0, +0.5, -2, 0; ratios 1, 1.25, 2, 1.
+GT = np.array([[1.0, 2.0], [4.0, 8.0]])
+PRED = np.array([[1.0, 2.5], [2.0, 8.0]])
+
+
+def test_compute_errors_by_hand():
+    m = compute_errors(PRED, GT)
+    assert m["rmse_m"] == pytest.approx(math.sqrt((0 + 0.25 + 4 + 0) / 4))        # 1.0308
+    assert m["rel"] == pytest.approx((0 + 0.5 / 2 + 2 / 4 + 0) / 4)               # 0.1875
+    assert m["sq_rel"] == pytest.approx((0 + 0.25 / 2 + 4 / 4 + 0) / 4)           # 0.28125
+    assert m["rmse_log"] == pytest.approx(math.sqrt((math.log(1.25) ** 2 + math.log(2) ** 2) / 4))
+    assert m["log10"] == pytest.approx((math.log10(1.25) + math.log10(2)) / 4)
+    # ratio 1.25 is not < 1.25 (strict), 2 is not < 1.25^3 = 1.953
+    assert m["delta1"] == pytest.approx(0.5)
+    assert m["delta2"] == pytest.approx(0.75)
+    assert m["delta3"] == pytest.approx(0.75)
+    assert set(m) == set(METRIC_NAMES)
+
+
+def test_perfect_prediction_scores_perfectly():
+    m = compute_errors(GT, GT)
+    assert m["rmse_m"] == 0 and m["rel"] == 0 and m["log10"] == 0
+    assert m["delta1"] == m["delta2"] == m["delta3"] == 1.0
+
+
+def test_valid_pixels_and_clamping():
+    gt = np.array([[0.0, 2.0], [12.0, 4.0]])        # 0 = missing, 12 > cap 10: both excluded
+    pred = np.array([[5.0, 20.0], [1.0, 4.0]])      # 20 is clamped to the cap 10
+    m = image_metrics(pred, gt, cap_m=10.0)
+    assert m["valid_pixels"] == 2
+    assert m["rmse_m"] == pytest.approx(math.sqrt(((10 - 2) ** 2 + 0) / 2))
+    assert m["rel"] == pytest.approx((8 / 2 + 0) / 2)
+    # a cap of 1 m leaves no valid pixel: the image is skipped (None)
+    assert image_metrics(pred, gt, cap_m=1.0) is None
+    # predictions below min are clamped up to it
+    m = image_metrics(np.array([[-3.0]]), np.array([[1.0]]), cap_m=10.0, min_m=0.5)
+    assert m["rmse_m"] == pytest.approx(0.5)
+
+
+def test_valid_mask_bounds_are_open_below_closed_above():
+    gt = np.array([0.001, 0.002, 10.0, 10.0001, np.nan, np.inf])
+    assert valid_mask(gt, cap_m=10.0, min_m=0.001).tolist() == [False, True, True, False, False, False]
+
+
+def test_median_scaling_removes_a_global_scale():
+    gt = np.array([[1.0, 2.0], [3.0, 4.0]])
+    m = image_metrics(2 * gt, gt, cap_m=10.0, median_scaling=True)
+    assert m["scale"] == pytest.approx(0.5)
+    assert m["rmse_m"] == pytest.approx(0.0, abs=1e-12) and m["delta1"] == 1.0
+    plain = image_metrics(2 * gt, gt, cap_m=10.0)
+    assert plain["rel"] == pytest.approx(1.0) and plain["delta1"] == 0.0
+
+
+def test_mean_is_over_images_not_pixels():
+    a = image_metrics(np.full((2, 2), 3.0), np.full((2, 2), 2.0), cap_m=10.0)   # rmse 1 over 4 px
+    b = image_metrics(np.array([[5.0]]), np.array([[5.0]]), cap_m=10.0)         # rmse 0 over 1 px
+    mean = mean_metrics([a, b, None])                                             # None = skipped image
+    assert mean["rmse_m"] == pytest.approx(0.5)          # pooled over the 5 pixels it would be 0.894
+    assert a["delta1"] == 0.0                            # ratio 3/2 = 1.5 is not < 1.25
+    assert mean["delta1"] == pytest.approx(0.5)
+    assert mean_metrics([a, b])["rel"] == pytest.approx((0.5 + 0.0) / 2)
+    with pytest.raises(UsageError, match="no image has valid ground-truth pixels"):
+        mean_metrics([None, None])
+
+
+def test_kitti_crops_match_the_published_fractions():
+    h, w = 375, 1242
+    garg = crop_mask((h, w), "garg")
+    # monodepth2: rows int(0.40810811 h):int(0.99189189 h), cols int(0.03594771 w):int(0.96405229 w)
+    assert garg.sum() == (371 - 153) * (1197 - 44)
+    assert garg[153, 44] and not garg[152, 44] and not garg[153, 43] and garg[370, 1196] and not garg[371, 1196]
+    eigen = crop_mask((h, w), "eigen")
+    assert eigen.sum() == (int(0.91351351 * h) - int(0.3324324 * h)) * (int(0.96405229 * w) - int(0.0359477 * w))
+    assert eigen[124, 44] and not eigen[123, 44]
+    assert crop_mask((h, w), "none").all() and crop_mask((h, w), None).all()
+    nyu = crop_mask((480, 640), "nyu")
+    assert nyu.sum() == (471 - 45) * (601 - 41)
+    assert set(CROPS) == {"garg", "eigen", "nyu"}
+
+
+def test_crop_restricts_valid_pixels():
+    gt = np.ones((375, 1242))
+    pred = np.ones((375, 1242))
+    pred[:100] = 50.0                                   # wrong only above the Garg crop (row 153)
+    assert image_metrics(pred, gt, cap_m=80.0, crop="garg")["rmse_m"] == 0.0
+    assert image_metrics(pred, gt, cap_m=80.0)["rmse_m"] > 10
+
+
+def test_bad_inputs_are_usage_errors():
+    with pytest.raises(UsageError, match="unknown crop 'middle'"):
+        crop_mask((4, 4), "middle")
+    with pytest.raises(UsageError, match="does not match ground truth of shape"):
+        image_metrics(np.ones((2, 2)), np.ones((3, 3)), cap_m=10.0)
+    with pytest.raises(UsageError, match="non-empty"):
+        compute_errors(np.array([]), np.array([]))
+
+
+def test_metrics_module_is_torch_free_and_py38():
+    code = "import sys, meter_edge.metrics, meter_edge.augment, meter_edge.datasets, meter_edge.evaluate; " \
+           "print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=str(REPO))
+    assert out.stdout.strip() == "False"
+    vermin = Path(sys.executable).parent / "vermin"
+    files = [str(REPO / "meter_edge" / n) for n in ("metrics.py", "datasets.py", "augment.py", "evaluate.py",
+                                                    "paper.py", "cli/eval.py")]
+    res = subprocess.run([str(vermin), "-t=3.8-", "--no-tips", "--violations"] + files,
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr

@@ -1,0 +1,137 @@
+"""DepthEstimator on the official XXS checkpoints exported to ONNX, on ../shared/data images."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from meter_edge.errors import InputError, ModelCardError
+from meter_edge.runtime.estimator import DepthEstimator
+from meter_edge.runtime.io import read_image
+from meter_edge.runtime.preprocess import cv2
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+DATA = SHARED / "data"
+REFERENCE = json.loads((SHARED / "spec" / "reference_outputs.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def nyu(nyu_xxs_onnx):
+    return DepthEstimator(nyu_xxs_onnx, providers=["cpu"], threads=1)
+
+
+@pytest.fixture(scope="module")
+def kitti(kitti_xxs_onnx):
+    return DepthEstimator(kitti_xxs_onnx, providers=["cpu"], threads=1)
+
+
+@pytest.mark.parametrize("case", REFERENCE["cases"], ids=lambda c: Path(c["image"]).name)
+def test_raw_output_matches_the_official_reference(case, nyu, kitti):
+    est = nyu if "nyu" in case["checkpoint"] else kitti
+    assert list(est.card.input_size) == case["input_size_hw"]
+    assert est.card.normalization == case["normalization"]
+    res = est.predict(read_image(SHARED / case["image"]))
+    raw = res.raw[0, 0]
+    assert list(raw.shape) == case["output_shape"]
+    for r, c, v in case["pixels"]:
+        assert raw[r, c] == pytest.approx(v, abs=0.05)  # cm / dm
+    assert float(raw.mean()) == pytest.approx(case["mean"], abs=0.05)
+
+
+def test_nyu_depth_is_metres_at_input_resolution(nyu):
+    img = read_image(DATA / "images" / "nyu_test" / "1_image.png")
+    res = nyu.predict(img)
+    assert nyu.card.output_unit == "cm"
+    assert res.depth_m.shape == img.shape[:2] == (480, 640)
+    assert res.depth_m.dtype == np.float32
+    assert nyu.card.min_depth_m <= res.depth_m.min() and res.depth_m.max() <= nyu.card.depth_cap_m
+    # cm -> m is a factor 100: the raw map's mean in cm is 100x the depth's (same map, resized).
+    small = cv2.resize(res.depth_m, (64, 48), interpolation=cv2.INTER_AREA)
+    assert float(res.raw.mean()) == pytest.approx(100.0 * float(small.mean()), rel=0.01)
+    assert 0.5 < float(np.median(res.depth_m)) < 5.0  # an indoor scene
+    assert set(res.timings_ms) == {"preprocess", "inference", "postprocess"}
+
+
+def test_kitti_depth_is_metres_from_decimetres(kitti):
+    img = read_image(DATA / "images" / "street.jpg")
+    res = kitti.predict(img)
+    assert kitti.card.output_unit == "dm" and kitti.card.depth_cap_m == 80.0
+    assert res.depth_m.shape == (235, 638)
+    assert float(res.depth_m.max()) == pytest.approx(float(res.raw.max()) / 10.0, rel=0.02)
+    assert 2.0 < float(np.median(res.depth_m)) < 80.0
+
+
+def test_depth_equals_the_torch_model(nyu):
+    """The ONNX runtime answer equals PyTorch's: raw output, then cm -> m, bilinear resize, clamp."""
+    torch = pytest.importorskip("torch")
+    from meter_edge.model import create_model
+
+    img = read_image(DATA / "rgbd" / "icl_livingroom1" / "rgb" / "00005.jpg")
+    model = create_model("xxs", weights=str(SHARED / "weights" / "build_model_best_nyu_xxs"))
+    x = nyu.prepare(img)
+    with torch.no_grad():
+        ref_raw = model(torch.from_numpy(x)).numpy()
+    res = nyu.predict(img)
+    np.testing.assert_allclose(res.raw, ref_raw, atol=0.02)  # centimetres
+    ref = np.clip(cv2.resize(ref_raw[0, 0] * 0.01, (640, 480), interpolation=cv2.INTER_LINEAR), 1e-3, 10.0)
+    np.testing.assert_allclose(res.depth_m, ref, atol=2e-4)  # metres
+
+
+def test_nearest_upsampling_keeps_raw_values(nyu):
+    img = read_image(DATA / "images" / "nyu_test" / "11_image.png")
+    res = nyu.predict(img, upsampling="nearest")
+    assert set(np.unique(res.depth_m)) <= set(np.unique(np.float32(res.raw * np.float32(0.01))))
+
+
+def test_grayscale_rgba_and_16bit_inputs(nyu):
+    rgb = read_image(DATA / "images" / "nyu_test" / "1_image.png")
+    base = nyu.predict(rgb).depth_m
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    with pytest.warns(UserWarning, match="grayscale"):
+        g = nyu.predict(gray).depth_m
+    assert g.shape == base.shape
+    rgba = np.dstack([rgb, np.full(rgb.shape[:2], 7, np.uint8)])
+    np.testing.assert_array_equal(nyu.predict(rgba).depth_m, base)  # alpha dropped, nothing else
+    sixteen = rgb.astype(np.uint16) * 257  # the same picture in 16 bits
+    np.testing.assert_allclose(nyu.predict(sixteen).depth_m, base, atol=0.05)
+    bgr = rgb[:, :, ::-1].copy()
+    np.testing.assert_array_equal(nyu.predict(bgr, bgr=True).depth_m, base)
+
+
+def test_card_overrides_and_cardless_model(nyu_xxs_onnx, tmp_path):
+    onnx = pytest.importorskip("onnx")
+    m = onnx.load(str(nyu_xxs_onnx))
+    del m.metadata_props[:]
+    bare = tmp_path / "bare.onnx"
+    onnx.save(m, str(bare))
+    with pytest.raises(ModelCardError, match="no meter-edge model card"):
+        DepthEstimator(bare)
+    with pytest.raises(ModelCardError, match="--normalize .*--unit"):
+        DepthEstimator(bare, card_options={})
+    est = DepthEstimator(bare, card_options={"normalization": "standardize", "output_unit": "cm", "depth_cap_m": 10.0})
+    assert est.card.input_size == (192, 256) and not est.has_embedded_card  # size read from the graph
+    img = read_image(DATA / "images" / "nyu_test" / "1_image.png")
+    ref = DepthEstimator(nyu_xxs_onnx).predict(img).depth_m
+    np.testing.assert_array_equal(est.predict(img).depth_m, ref)
+    capped = DepthEstimator(nyu_xxs_onnx, card_overrides={"depth_cap_m": 1.0}).predict(img).depth_m
+    assert capped.max() <= 1.0 and np.allclose(capped, np.minimum(ref, 1.0))
+    with pytest.raises(ModelCardError, match="takes 192x256 images but the card says 256x320"):
+        DepthEstimator(nyu_xxs_onnx, card_overrides={"input_size": (256, 320)})
+
+
+def test_non_depth_onnx_is_refused(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+
+    graph = helper.make_graph([helper.make_node("Relu", ["x"], ["y"])], "g",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 10])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 10])])
+    path = tmp_path / "relu.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), str(path))
+    with pytest.raises(ModelCardError, match=r"takes input of shape \[1, 10\], not an image"):
+        DepthEstimator(path, card_options={"input_size": (64, 64), "normalization": "unit", "output_unit": "m"})
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not a protobuf at all")
+    with pytest.raises(InputError, match="not a model onnxruntime can load"):
+        DepthEstimator(junk)

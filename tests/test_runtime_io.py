@@ -1,0 +1,139 @@
+"""Image decoding with clear errors, atomic writers, the video writer and the sample image."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from meter_edge.errors import InputError, OutputError
+from meter_edge.runtime import io
+from meter_edge.runtime.preprocess import cv2
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data"
+NYU_PNG = DATA / "images" / "nyu_test" / "1_image.png"
+ICL_JPG = DATA / "rgbd" / "icl_livingroom1" / "rgb" / "00000.jpg"
+ICL_DEPTH = DATA / "rgbd" / "icl_livingroom1" / "depth" / "00000.png"
+NYU_PPM = DATA / "rgbd" / "nyu_raw" / "NYU_color.ppm"
+NYU_PGM = DATA / "rgbd" / "nyu_raw" / "NYU_depth.pgm"
+
+
+def test_reads_8_and_16_bit_png_jpeg_ppm_pgm_as_rgb():
+    png = io.read_image(NYU_PNG)
+    assert png.shape == (480, 640, 3) and png.dtype == np.uint8
+    np.testing.assert_array_equal(png, cv2.cvtColor(cv2.imread(str(NYU_PNG)), cv2.COLOR_BGR2RGB))  # RGB order
+    jpg = io.read_image(ICL_JPG)
+    assert jpg.shape == (480, 640, 3) and jpg.dtype == np.uint8
+    ppm = io.read_image(NYU_PPM)
+    assert ppm.shape == (480, 640, 3) and ppm.dtype == np.uint8
+    pgm = io.read_image(NYU_PGM)
+    assert pgm.ndim == 2 and pgm.dtype == np.uint16
+    depth16 = io.read_image(ICL_DEPTH)
+    assert depth16.ndim == 2 and depth16.dtype == np.uint16 and depth16.max() > 255
+
+
+def test_reads_gray_and_rgba(tmp_path):
+    rgb = io.read_image(NYU_PNG)
+    rgba = np.dstack([rgb, np.full(rgb.shape[:2], 200, np.uint8)])
+    io.write_image(tmp_path / "a.png", rgba)
+    back = io.read_image(tmp_path / "a.png")
+    assert back.shape == (480, 640, 4)
+    np.testing.assert_array_equal(back, rgba)
+    io.write_image(tmp_path / "g.png", rgb[:, :, 1])
+    assert io.read_image(tmp_path / "g.png").shape == (480, 640)
+
+
+def test_bad_image_files_name_the_file(tmp_path):
+    data = NYU_PNG.read_bytes()
+    cases = {
+        "missing.png": (None, "does not exist"),
+        "empty.png": (b"", r"is empty \(0 bytes\)"),
+        "cut.png": (data[: len(data) // 2], "is truncated .*PNG without its IEND"),
+        "cut.jpg": (ICL_JPG.read_bytes()[:5000], "is truncated .*JPEG without its end-of-image"),
+        "cut.ppm": (NYU_PPM.read_bytes()[:4000], "not an image OpenCV can decode"),
+        "notes.png": (b"these are my notes, not a picture\n", "not an image OpenCV can decode"),
+    }
+    for name, (content, msg) in cases.items():
+        p = tmp_path / name
+        if content is not None:
+            p.write_bytes(content)
+        with pytest.raises(InputError, match=msg) as err:
+            io.read_image(p)
+        assert str(p) in str(err.value) and "\n" not in str(err.value)
+    with pytest.raises(InputError, match="is a folder"):
+        io.read_image(tmp_path)
+
+
+def test_depth_png_round_trip_within_1mm(tmp_path):
+    rng = np.random.RandomState(0)
+    depth = rng.uniform(0.001, 10.0, (48, 64)).astype(np.float32)
+    depth[0, 0], depth[0, 1], depth[0, 2], depth[0, 3] = np.nan, 0.0, 70.0, np.inf  # invalid / too far
+    io.write_npy(tmp_path / "d.npy", depth)
+    io.write_depth_png(tmp_path / "d.png", depth)
+    raw = cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16 and raw.shape == (48, 64)
+    assert list(raw[0, :4]) == [0, 0, 0, 0]  # 0 = invalid: NaN, 0 m, > 65.535 m, inf
+    back = io.read_depth_png(tmp_path / "d.png")
+    npy = np.load(tmp_path / "d.npy")
+    ok = np.isfinite(back)
+    assert ok.sum() == 48 * 64 - 4
+    assert np.abs(back[ok] - npy[ok]).max() <= 0.0005 + 1e-6  # rounding to the millimetre
+    assert np.isnan(back[0, :4]).all()
+
+
+def test_writers_leave_no_partial_file(tmp_path):
+    target = tmp_path / "x.npy"
+    io.write_npy(target, np.zeros(3))
+    with pytest.raises(ValueError):
+        io.write_npy(target, np.array([object()], dtype=object))  # pickling refused mid-write
+    np.testing.assert_array_equal(np.load(target), np.zeros(3))  # the old file is intact
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.npy"]
+    with pytest.raises(OutputError, match="cannot write in"):
+        io.write_npy(tmp_path / "no" / "such" / "x.npy", np.zeros(1))
+    assert (target.stat().st_mode & 0o777) == io.FILE_MODE  # not mkstemp's 0600
+
+
+def test_check_writable_dir(tmp_path):
+    d = io.check_writable_dir(tmp_path / "a" / "b")
+    assert d.is_dir()
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(OutputError, match="exists and is not a folder"):
+        io.check_writable_dir(f)
+    with pytest.raises(OutputError, match="cannot create folder"):
+        io.check_writable_dir(f / "sub")
+
+
+def test_video_writer_renames_at_close_and_abort_deletes(tmp_path):
+    frames = [np.full((48, 64, 3), v, np.uint8) for v in (0, 80, 160, 240)]
+    with io.AtomicVideoWriter(tmp_path / "v.avi", fps=12) as w:
+        for f in frames:
+            w.write(f)
+        assert not (tmp_path / "v.avi").exists()  # only the temporary file until closed
+    cap = cv2.VideoCapture(str(tmp_path / "v.avi"))
+    n, means = 0, []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        n += 1
+        means.append(f.mean())
+    assert n == 4 and cap.get(cv2.CAP_PROP_FPS) == pytest.approx(12)
+    assert means[0] < means[-1]
+    with pytest.raises(RuntimeError):
+        with io.AtomicVideoWriter(tmp_path / "w.avi", fps=12) as w:
+            w.write(frames[0])
+            raise RuntimeError("stream failed")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["v.avi"]
+
+
+def test_sample_image_is_shipped_and_rebuilds_identically():
+    from meter_edge.data.make_sample import render_room
+
+    p = io.sample_image_path()
+    assert p.is_file() and p.parent.name == "data"
+    img = io.read_image(p)
+    rgb, depth = render_room()
+    assert img.shape == rgb.shape == (480, 640, 3)
+    assert int(np.abs(img.astype(int) - rgb.astype(int)).max()) <= 1  # same render (PNG is lossless)
+    assert 1.9 < float(depth.min()) < float(depth.max()) <= 5.6
+    assert "CC0" in (p.parent / "README.md").read_text()

@@ -1,0 +1,57 @@
+"""Point clouds from depth + pinhole intrinsics: counts, back-projection, the dataset camera."""
+import numpy as np
+import pytest
+
+from meter_edge.cards import DATASETS, official_card
+from meter_edge.errors import UsageError
+from meter_edge.runtime.estimator import card_from_options
+from meter_edge.runtime.pointcloud import (Intrinsics, backproject, read_ply, resolve_intrinsics,
+                                           write_pointcloud)
+
+NYU = official_card("xxs", "nyu")
+
+
+def test_default_camera_is_the_dataset_camera_scaled_to_the_image():
+    fx, fy, cx, cy = DATASETS["nyu"].intrinsics
+    cam = resolve_intrinsics(NYU, (640, 480))
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == pytest.approx((fx, fy, cx, cy))
+    half = resolve_intrinsics(NYU, (320, 240))
+    assert (half.fx, half.fy, half.cx, half.cy) == pytest.approx((fx / 2, fy / 2, cx / 2, cy / 2))
+    kitti = resolve_intrinsics(official_card("xxs", "kitti"), (1242, 375))
+    assert kitti.fx == pytest.approx(721.5377)
+    given = resolve_intrinsics(NYU, (640, 480), fx=500.0)
+    assert (given.fx, given.fy, given.cx) == pytest.approx((500.0, 500.0, cx))  # fy follows a given fx
+
+
+def test_cardless_model_needs_explicit_focal():
+    card = card_from_options(None, input_size=(64, 64), normalization="unit", output_unit="m")
+    with pytest.raises(UsageError, match="no default camera: pass --fx"):
+        resolve_intrinsics(card, (64, 64))
+    cam = resolve_intrinsics(card, (64, 48), fx=50.0)
+    assert (cam.fy, cam.cx, cam.cy) == (50.0, 31.5, 23.5)
+    with pytest.raises(UsageError, match="must be positive"):
+        resolve_intrinsics(card, (64, 48), fx=-1.0)
+
+
+def test_pixels_back_project_to_the_right_xyz(tmp_path):
+    cam = Intrinsics(500.0, 400.0, 31.5, 23.5, (64, 48))
+    depth = np.full((48, 64), 2.0, np.float32)
+    depth[10, 50] = 4.0
+    depth[0, 0] = np.nan  # invalid pixels are left out
+    depth[0, 1] = 0.0
+    pts, rc = backproject(depth, cam)
+    assert pts.shape == (48 * 64 - 2, 3)
+    i = int(np.flatnonzero((rc[:, 0] == 10) & (rc[:, 1] == 50))[0])
+    np.testing.assert_allclose(pts[i], [(50 - 31.5) * 4.0 / 500.0, (10 - 23.5) * 4.0 / 400.0, 4.0], rtol=1e-6)
+    image = np.zeros((48, 64, 3), np.uint8)
+    image[10, 50] = (255, 10, 20)
+    n = write_pointcloud(tmp_path / "p.ply", depth, cam, image)
+    assert n == 48 * 64 - 2
+    xyz, rgb = read_ply(tmp_path / "p.ply")
+    assert xyz.shape == (n, 3) and rgb.shape == (n, 3)
+    j = int(np.flatnonzero(xyz[:, 2] == 4.0)[0])
+    assert rgb[j].tolist() == [255, 10, 20]
+    np.testing.assert_allclose(xyz[j], pts[i])
+    header = (tmp_path / "p.ply").read_bytes()[:200]
+    assert header.startswith(b"ply\nformat binary_little_endian 1.0\n") and b"element vertex %d" % n in header
+    assert write_pointcloud(tmp_path / "s.ply", depth, cam, stride=4) == 12 * 16 - 1  # (0, 0) is NaN

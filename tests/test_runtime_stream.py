@@ -1,0 +1,103 @@
+"""Stream mode: order, per-stage timings, error handling, videos made here with OpenCV."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from meter_edge.errors import InputError, OutputError
+from meter_edge.runtime.estimator import DepthEstimator
+from meter_edge.runtime.io import read_image
+from meter_edge.runtime.preprocess import cv2
+from meter_edge.runtime.stream import STAGES, VideoSource, measure_bare_fps, run_stream
+
+REPO = Path(__file__).resolve().parents[1]
+NYU_TEST = REPO.parent / "shared" / "data" / "images" / "nyu_test"
+
+
+@pytest.fixture(scope="module")
+def est(nyu_xxs_onnx):
+    return DepthEstimator(nyu_xxs_onnx, providers=["cpu"], threads=1)
+
+
+@pytest.fixture(scope="module")
+def images():
+    return [read_image(p) for p in sorted(NYU_TEST.glob("*.png"))[:4]]
+
+
+def make_video(path: Path, frames, fps: float = 10.0) -> Path:
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (frames[0].shape[1], frames[0].shape[0]))
+    assert w.isOpened()
+    for f in frames:
+        w.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    w.release()
+    return path
+
+
+def test_stream_keeps_order_and_equals_predict(est, images):
+    seen = []
+    source = [(i, img) for i, img in enumerate(images * 2)]
+    report = run_stream(est, source, lambda k, img, d, t: seen.append((k, d)), queue_size=2)
+    assert [k for k, _ in seen] == list(range(8))
+    for k, d in seen:
+        np.testing.assert_array_equal(d, est.predict(source[k][1]).depth_m)
+    assert report.frames == 8 and report.failed == 0 and report.fps > 0
+    assert set(report.mean_ms()) == set(STAGES)
+    assert all(len(v) == 8 for v in report.stage_ms.values())
+    assert report.mean_ms()["inference"] > 0
+
+
+def test_unreadable_items_are_reported_in_order_and_skipped(est, images):
+    bad = InputError("x.png is empty (0 bytes)")
+    source = [(0, images[0]), (1, bad), (2, np.zeros((4, 4, 2), np.uint8)), (3, images[1])]
+    events = []
+    report = run_stream(est, source, lambda k, img, d, t: events.append(("ok", k)),
+                        on_error=lambda k, e: events.append(("err", k, str(e))))
+    assert [e[:2] for e in events] == [("ok", 0), ("err", 1), ("err", 2), ("ok", 3)]
+    assert "0 bytes" in events[1][2] and "not HxW" in events[2][2]
+    assert report.frames == 2 and report.failed == 2
+
+
+def test_a_sink_error_stops_the_stream_and_is_raised(est, images):
+    def sink(k, img, d, t):
+        if k == 2:
+            raise OutputError("disk full")
+
+    calls = []
+
+    def frames():
+        for i in range(50):
+            calls.append(i)
+            yield i, images[0]
+
+    with pytest.raises(OutputError, match="disk full"):
+        run_stream(est, frames(), sink, queue_size=2)
+    assert len(calls) < 50  # bounded queues: the reader stopped soon after
+
+
+def test_video_source_reads_a_video_made_by_opencv(tmp_path, images):
+    small = [cv2.resize(im, (320, 240), interpolation=cv2.INTER_AREA) for im in images]
+    path = make_video(tmp_path / "clip.avi", small, fps=15)
+    src = VideoSource(path)
+    assert src.fps == pytest.approx(15) and src.frame_count == 4 and src.size_hw == (240, 320)
+    frames = list(src)
+    assert len(frames) == 4 and frames[0][1].shape == (240, 320, 3)
+    # MJPG is lossy; the frames still look like the images (RGB order kept).
+    assert np.abs(frames[2][1].astype(int) - small[2].astype(int)).mean() < 6
+    assert len(list(VideoSource(path, max_frames=2))) == 2
+
+
+def test_unopenable_video_and_camera(tmp_path):
+    (tmp_path / "junk.avi").write_bytes(b"RIFF but not really a video" * 10)
+    (tmp_path / "empty.mp4").write_bytes(b"")
+    with pytest.raises(InputError, match="cannot open .*junk.avi: not a video"):
+        VideoSource(tmp_path / "junk.avi")
+    with pytest.raises(InputError, match="empty.mp4 is empty"):
+        VideoSource(tmp_path / "empty.mp4")
+    with pytest.raises(InputError, match="does not exist"):
+        VideoSource(tmp_path / "gone.avi")
+    with pytest.raises(InputError, match="cannot open camera 97"):
+        VideoSource(97)
+
+
+def test_bare_fps_is_positive(est, images):
+    assert measure_bare_fps(est, images[0], frames=3, warmup=1) > 0

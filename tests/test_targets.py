@@ -1,0 +1,147 @@
+"""Target profiles: the bundled files, lookup by name and path, and every kind of bad file."""
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from meter_edge.errors import ProfileError
+from meter_edge.targets import (Profile, available_cores, default_profile_name, host_memory_mb, list_profiles,
+                                load_profile, profile_dirs)
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+PAPER = json.loads((SHARED / "spec" / "paper_results.json").read_text())
+NANO_TOML = (REPO / "profiles" / "jetson-nano.toml").read_text()
+
+
+def test_bundled_profiles_are_listed_and_load():
+    assert list_profiles() == ["host", "jetson-nano", "jetson-nano-2gb", "jetson-orin-nano", "jetson-tx1"]
+    for name in list_profiles():
+        p = load_profile(name)
+        assert isinstance(p, Profile) and p.name == name
+        assert p.memory_budget_mb <= p.memory_total_mb
+        assert p.default_precision in p.precisions
+
+
+def test_jetson_nano_facts_from_jetson_md():
+    p = load_profile("jetson-nano")
+    assert (p.cpu_cores, p.cuda_cores, p.compute_capability, p.gpu_arch) == (4, 128, "5.3", "Maxwell")
+    assert (p.memory_total_mb, p.memory_budget_mb) == (3964, 2100)  # tegrastats; paper's "< 2.1 GB"
+    assert p.max_opset == 13 and p.tensorrt == "8.2.1" and p.cuda == "10.2"
+    assert p.precisions == ("fp32", "fp16") and p.default_precision == "fp16" and p.int8 is False
+    assert (p.python_system, p.python_runtime) == ("3.6.9", "3.8")
+    tx1 = load_profile("jetson-tx1")
+    assert (tx1.cpu_cores, tx1.cuda_cores, tx1.cpu_max_mhz, tx1.memory_total_mb) == (4, 256, 1734, 3984)
+    orin = load_profile("jetson-orin-nano")
+    assert (orin.cpu_cores, orin.compute_capability, orin.max_opset, orin.int8) == (6, "8.7", 17, True)
+
+
+@pytest.mark.parametrize("board", ["jetson-tx1", "jetson-nano"])
+def test_paper_fps_match_paper_results(board):
+    p = load_profile(board)
+    for ds, rows in PAPER["fps"][board].items():
+        for variant, fps in rows.items():
+            assert p.paper_fps(variant, ds) == pytest.approx(fps)
+    assert p.paper_fps("test", "nyu") is None
+
+
+def test_boards_without_paper_figures():
+    assert load_profile("jetson-nano-2gb").paper_fps("xxs", "nyu") is None
+    assert load_profile("host").paper_fps("xxs", "nyu") is None
+
+
+def test_host_profile_is_this_machine():
+    p = load_profile("host")
+    assert p.kind == "host" and not p.is_jetson
+    assert p.cpu_cores_auto and p.cpu_cores == available_cores()
+    assert p.memory_total_mb == host_memory_mb() > 100
+    assert p.precisions == ("fp32",) and p.cuda_cores == 0
+
+
+def test_profile_is_frozen_and_round_trips_to_dict():
+    p = load_profile("jetson-nano")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        p.memory_budget_mb = 1  # type: ignore[misc]
+    d = p.to_dict()
+    assert d["memory"]["budget_mb"] == 2100 and d["paper_fps"]["kitti"]["xxs"] == 15.1
+    json.dumps(d)
+
+
+def test_load_by_path_and_name_is_the_same(tmp_path):
+    f = tmp_path / "my-board.toml"
+    f.write_text(NANO_TOML.replace('name = "jetson-nano"', 'name = "my-board"'))
+    p = load_profile(str(f))
+    assert p.name == "my-board" and p.source == str(f)
+    assert dataclasses.replace(p, name="jetson-nano", source="") == dataclasses.replace(
+        load_profile("jetson-nano"), source="")
+
+
+def test_profiles_folder_found_as_package_data():
+    dirs = profile_dirs()
+    assert any((d / "jetson-nano.toml").is_file() for d in dirs)
+
+
+def test_unknown_profile_lists_known_names():
+    with pytest.raises(ProfileError, match=r"unknown profile 'jetson-xavier': choose one of host, jetson-nano"):
+        load_profile("jetson-xavier")
+    with pytest.raises(ProfileError, match=r"profile file .*nothere.toml does not exist"):
+        load_profile("nothere.toml")
+
+
+BAD = [
+    # (edit of the nano file, key named in the message, value named in the message)
+    (lambda t: 'board_rev = "A02"\n' + t, "unknown key 'board_rev'", "'A02'"),
+    (lambda t: t.replace("[cpu]\n", "[cpu]\nthreads = 8\n"), "cpu.threads", "8"),
+    (lambda t: t.replace("max_opset = 13", ""), "onnx.max_opset", "missing key"),
+    (lambda t: t.replace("[onnx]\n", "[notonnx]\n"), "notonnx", "unknown key"),
+    (lambda t: t.replace("cores = 4 ", 'cores = "four" '), "cpu.cores", "'four'"),
+    (lambda t: t.replace("cores = 4 ", "cores = true "), "cpu.cores", "True"),
+    (lambda t: t.replace("cores = 4 ", "cores = -4 "), "cpu.cores", "-4"),
+    (lambda t: t.replace("budget_mb = 2100", "budget_mb = -1"), "memory.budget_mb", "-1"),
+    (lambda t: t.replace("budget_mb = 2100", "budget_mb = 5000"), "memory.budget_mb", "5000"),
+    (lambda t: t.replace("budget_mb = 2100", 'budget_mb = "2100"'), "memory.budget_mb", "'2100'"),
+    (lambda t: t.replace('supported = ["fp32", "fp16"]', 'supported = ["fp32", "int4"]'), "precision.supported",
+     "int4"),
+    (lambda t: t.replace('default = "fp16"', 'default = "fp64"'), "precision.default", "'fp64'"),
+    (lambda t: t.replace("max_opset = 13", "max_opset = 3"), "onnx.max_opset", "3"),
+    (lambda t: t.replace("xxs = 23.2", "xxl = 23.2"), "paper_fps.nyu.xxl", "23.2"),
+    (lambda t: t.replace("xxs = 23.2", "xxs = -23.2"), "paper_fps.nyu.xxs", "-23.2"),
+    (lambda t: t.replace('kind = "jetson"', 'kind = "phone"'), "kind", "'phone'"),
+]
+
+
+@pytest.mark.parametrize("edit,key,value", BAD)
+def test_bad_profile_names_file_key_and_value(tmp_path, edit, key, value):
+    f = tmp_path / "bad.toml"
+    f.write_text(edit(NANO_TOML))
+    with pytest.raises(ProfileError) as err:
+        load_profile(f)
+    msg = str(err.value)
+    assert "\n" not in msg
+    assert str(f) in msg and key in msg and value in msg
+
+
+def test_missing_section_and_bad_toml(tmp_path):
+    f = tmp_path / "nomem.toml"
+    start = NANO_TOML.index("[memory]")
+    end = NANO_TOML.index("[power]")
+    f.write_text(NANO_TOML[:start] + NANO_TOML[end:])
+    with pytest.raises(ProfileError, match=r"nomem.toml: missing section \[memory\]"):
+        load_profile(f)
+    g = tmp_path / "broken.toml"
+    g.write_text("name = \n")
+    with pytest.raises(ProfileError, match=r"broken.toml is not valid TOML"):
+        load_profile(g)
+
+
+@pytest.mark.parametrize("model,expected", [
+    ("NVIDIA Jetson Nano Developer Kit", "jetson-nano"),
+    ("NVIDIA Jetson Nano 2GB Developer Kit", "jetson-nano-2gb"),
+    ("NVIDIA Jetson TX1", "jetson-tx1"),
+    ("NVIDIA Jetson Orin Nano Developer Kit", "jetson-orin-nano"),
+    ("", "host"),
+])
+def test_default_profile_from_device_tree_model(model, expected):
+    assert default_profile_name(model) == expected

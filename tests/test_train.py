@@ -1,0 +1,247 @@
+"""Training: a short real run lowers the loss and keeps the best checkpoint in the official
+layout; resume reproduces the uninterrupted run; DDP with 2 gloo CPU processes; bad input."""
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from meter_edge.cli import app
+from meter_edge.datasets import open_dataset
+from meter_edge.evaluate import TorchPredictor, evaluate
+from meter_edge.model import METER, create_model
+from meter_edge.train import TrainConfig, load_resume_state, masked_area_resize, train
+from meter_edge.variants import TEST_VARIANT
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+REDWOOD = SHARED / "data" / "rgbd" / "redwood"          # 5 real RGB-D frames
+IMAGE = SHARED / "data" / "images" / "nyu_test" / "1_image.png"
+runner = CliRunner()
+
+
+def _cfg(out, **kw):
+    base = dict(data=str(REDWOOD), format="redwood", variant="test", output=str(out), epochs=12, batch_size=2,
+                lr=2e-2, input_size=(64, 64), val_fraction=0.0, augment=False, seed=0)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "best.pt"
+    steps = []
+    result = train(_cfg(out), on_step=steps.append)
+    return result, steps
+
+
+def test_short_run_lowers_the_loss(short_run):
+    result, steps = short_run
+    hist = result.history
+    assert [r["epoch"] for r in hist] == list(range(1, 13))
+    first, last = hist[0]["train"], hist[-1]["train"]
+    assert last["loss"] < 0.6 * first["loss"], (first, last)
+    assert last["depth"] < first["depth"]                  # L1 in cm goes down
+    assert hist[-1]["val"]["rmse_m"] < 0.8 * hist[0]["val"]["rmse_m"]
+    for r in hist:
+        assert r["samples"] == 5 and r["steps"] == 3 and r["world_size"] == 1
+        assert r["train"]["loss"] == pytest.approx(sum(r["train"][k] for k in ("depth", "grad", "norm", "ssim")),
+                                                   rel=1e-6)
+    assert len(steps) == 12 * 3 and set(steps[0]) >= {"loss", "depth", "grad", "norm", "ssim", "epoch", "step"}
+
+
+def test_best_checkpoint_is_official_layout_and_the_best_epoch(short_run):
+    result, _ = short_run
+    sd = torch.load(str(result.output), map_location="cpu", weights_only=True)
+    assert isinstance(sd, dict) and set(sd) == set(METER(TEST_VARIANT).state_dict())
+    assert all(isinstance(v, torch.Tensor) for v in sd.values())
+    model = create_model("test", weights=result.output)     # what every other command does
+    rmses = [r["val"]["rmse_m"] for r in result.history]
+    assert result.best_metric == pytest.approx(min(rmses)) and result.best_epoch == 1 + int(np.argmin(rmses))
+    # never overwritten by a worse epoch: the file scores exactly the best epoch's RMSE
+    assert result.card.variant == "test" and result.card.input_size == (64, 64) and result.card.output_unit == "cm"
+    pred = TorchPredictor(result.card, model=model)
+    rep = evaluate(open_dataset(REDWOOD, "redwood"), pred, cap_m=10.0)
+    assert rep.mean["rmse_m"] == pytest.approx(result.best_metric, rel=1e-5)
+    # the log: one JSON object per line, start / epochs / end
+    lines = [json.loads(l) for l in result.log_path.read_text().splitlines()]
+    assert lines[0]["event"] == "start" and lines[-1]["event"] == "end"
+    assert [l["epoch"] for l in lines if l["event"] == "epoch"] == list(range(1, 13))
+    assert lines[0]["loss_weights"] == {"lambda1": 0.5, "lambda2": 100.0, "lambda3": 100.0}   # cm defaults
+    assert lines[-1]["best_epoch"] == result.best_epoch
+
+
+def test_lr_steps_down_every_20_epochs_by_default(tmp_path):
+    r = train(_cfg(tmp_path / "lr.pt", epochs=3, lr_step_epochs=2, lr=1e-3))
+    assert [h["lr"] for h in r.history] == pytest.approx([1e-3, 1e-3, 1e-4])
+    assert TrainConfig("d", "icl", "xxs", "o").lr_step_epochs == 20
+    assert TrainConfig("d", "icl", "xxs", "o").betas == (0.9, 0.999)
+    assert TrainConfig("d", "icl", "xxs", "o").weight_decay == 0.01
+
+
+def test_resume_reproduces_the_uninterrupted_run(tmp_path):
+    full = train(_cfg(tmp_path / "full.pt", epochs=3, augment=True, lr=5e-3))
+    train(_cfg(tmp_path / "part.pt", epochs=2, augment=True, lr=5e-3))
+    resumed = train(_cfg(tmp_path / "part.pt", epochs=3, augment=True, lr=5e-3, resume=True))
+    assert [r["epoch"] for r in resumed.history] == [3]
+    a = load_resume_state(full.resume_path, "test")
+    b = load_resume_state(resumed.resume_path, "test")
+    assert a["epoch"] == b["epoch"] == 3
+    for k in a["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], rtol=1e-4, atol=1e-5)
+    assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"] == 3
+    log = [json.loads(l) for l in (tmp_path / "part.pt.log.jsonl").read_text().splitlines()]
+    assert [l["epoch"] for l in log if l["event"] == "epoch"] == [1, 2, 3]     # appended on resume
+
+
+def test_divergence_stops_with_a_message_and_no_file(tmp_path):
+    from meter_edge.errors import UsageError
+
+    with pytest.raises(UsageError, match="training diverged at epoch 1, step .* lower --lr"):
+        train(_cfg(tmp_path / "div.pt", epochs=2, lr=1e6))
+    assert not (tmp_path / "div.pt").exists()
+
+
+def test_masked_area_resize_ignores_holes():
+    d = np.array([[2.0, 0.0, 5.0, 5.0], [4.0, 0.0, 5.0, 5.0]], np.float32)
+    t, m = masked_area_resize(d, (1, 2))
+    np.testing.assert_allclose(t, [[3.0, 5.0]])                  # (2 + 4) / 2, holes not counted
+    assert m.all()
+    t, m = masked_area_resize(np.zeros((2, 2), np.float32), (1, 1))
+    assert t[0, 0] == 0 and not m[0, 0]
+
+
+# --- the CLI, as a user types it; export and inference of the result ------------------------------
+
+def _cli(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "meter_edge", *args], capture_output=True, text=True,
+                          cwd=str(REPO), env=env)
+
+
+@pytest.fixture(scope="module")
+def xxs_checkpoint(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli_train") / "robot_xxs.pt"
+    r = _cli("train", "--data", str(REDWOOD), "--format", "redwood", "--variant", "xxs", "--input-size", "64x64",
+             "--epochs", "2", "--batch-size", "2", "--val-fraction", "0.2", "--output", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "best epoch" in r.stdout and out.is_file()
+    assert "epoch 1" in r.stderr and "val RMSE" in r.stderr       # per-epoch lines when not a TTY
+    return out
+
+
+def test_cli_train_checkpoint_loads_exports_and_infers(xxs_checkpoint, tmp_path):
+    create_model("xxs", weights=xxs_checkpoint)
+    onnx_export = pytest.importorskip("meter_edge.onnx_export")
+    estimator = pytest.importorskip("meter_edge.runtime.estimator")
+    res = onnx_export.export_onnx("xxs", dataset="nyu", weights=str(xxs_checkpoint), input_size=(64, 64),
+                                  output=tmp_path / "robot.onnx")
+    est = estimator.DepthEstimator(res.path)
+    rgb = cv2.cvtColor(cv2.imread(str(IMAGE)), cv2.COLOR_BGR2RGB)
+    depth = est.predict(rgb).depth_m
+    assert depth.shape == rgb.shape[:2] and depth.dtype == np.float32
+    assert np.isfinite(depth).all() and depth.min() >= 1e-3 and depth.max() <= 10.0
+    torch_depth = TorchPredictor(est.card, variant="xxs", weights=xxs_checkpoint)(rgb)
+    np.testing.assert_allclose(depth, torch_depth, atol=2e-3)     # metres: same network either way
+
+
+def test_ddp_two_gloo_processes(tmp_path):
+    out = tmp_path / "ddp.pt"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                        "-m", "meter_edge", "train", "--data", str(REDWOOD), "--format", "redwood",
+                        "--variant", "xxs", "--input-size", "64x64", "--epochs", "1", "--batch-size", "2",
+                        "--val-fraction", "0", "--output", str(out), "--quiet", "--json"],
+                       capture_output=True, text=True, cwd=str(REPO), env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout)                      # one report, from rank 0 only
+    assert summary["output"] == str(out) and summary["best_epoch"] == 1
+    log = [json.loads(l) for l in (tmp_path / "ddp.pt.log.jsonl").read_text().splitlines()]
+    assert log[0]["world_size"] == 2
+    epoch = [l for l in log if l["event"] == "epoch"][0]
+    # DistributedSampler pads 5 pairs to 6: 3 steps of 1 image on each rank; the loss terms are
+    # all-reduced, so the log counts 6 samples from both processes.
+    assert epoch["samples"] == 6 and epoch["steps"] == 3 and epoch["world_size"] == 2
+    create_model("xxs", weights=out)
+
+
+# --- bad input: one line, exit 2, nothing written --------------------------------------------------
+
+def _folder(root, rgb_hw=(8, 10), depth_hw=(8, 10), depth_dtype=np.uint16, n=1):
+    (root / "rgb").mkdir(parents=True)
+    (root / "depth").mkdir()
+    for i in range(n):
+        cv2.imwrite(str(root / "rgb" / ("%d.png" % i)), np.full(rgb_hw + (3,), 128, np.uint8))
+        cv2.imwrite(str(root / "depth" / ("%d.png" % i)), np.full(depth_hw, 100, depth_dtype))
+    return root
+
+
+def _train_cli(data, out, *extra, fmt="icl", variant="xxs"):
+    return runner.invoke(app, ["train", "--data", str(data), "--format", fmt, "--variant", variant, "--input-size",
+                               "64x64", "--epochs", "1", "--batch-size", "1", "--output", str(out), "--quiet",
+                               *extra])
+
+
+@pytest.mark.parametrize("case,msg", [
+    ("missing", "data path .*nowhere does not exist"),
+    ("empty", "no RGB-D pairs in"),
+    ("size", "0.png is 10x8 but its depth .*0.png is 5x4"),
+    ("dtype", "has dtype uint8: this format stores uint16 depth"),
+    ("batch", "batch size 9 is larger than the 2 training pairs"),
+])
+def test_bad_training_data(tmp_path, case, msg):
+    data = tmp_path / "data"
+    extra = []
+    if case == "empty":
+        (data / "rgb").mkdir(parents=True)
+        (data / "depth").mkdir()
+    elif case == "size":
+        _folder(data, depth_hw=(4, 5))
+    elif case == "dtype":
+        _folder(data, depth_dtype=np.uint8)
+    elif case == "batch":
+        _folder(data, n=2)
+        extra = ["--batch-size", "9", "--val-fraction", "0"]
+    elif case == "missing":
+        data = tmp_path / "nowhere"
+    out = tmp_path / "out.pt"
+    r = _train_cli(data, out, *extra)
+    assert r.exit_code == 2, r.output
+    err = r.stderr.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: ") and "Traceback" not in r.output
+    assert re.search(msg, err), err
+    assert not out.exists() and list(tmp_path.glob("out.pt*")) == []
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message of a machine without CUDA")
+def test_cuda_without_a_gpu(tmp_path):
+    r = _train_cli(REDWOOD, tmp_path / "o.pt", "--device", "cuda", fmt="redwood")
+    assert r.exit_code == 2 and "--device cuda, but this torch sees no CUDA GPU" in r.stderr
+
+
+def test_unknown_format_is_rejected():
+    r = runner.invoke(app, ["train", "--data", str(REDWOOD), "--format", "nyuv3", "--variant", "xxs"])
+    assert r.exit_code == 2 and "Invalid value for '--format'" in r.output
+
+
+def test_resume_errors_and_existing_output(xxs_checkpoint, tmp_path):
+    # resume file of another variant
+    r = _train_cli(REDWOOD, xxs_checkpoint, "--resume", "--epochs", "3", fmt="redwood", variant="xs")
+    assert r.exit_code == 2
+    assert "is for METER-xxs, not xs: pass --variant xxs" in r.stderr
+    # a finished best checkpoint is never replaced by a fresh run without --overwrite
+    before = xxs_checkpoint.read_bytes()
+    r = _train_cli(REDWOOD, xxs_checkpoint, fmt="redwood")
+    assert r.exit_code == 2 and "exists: pass --resume to continue that run, --overwrite" in r.stderr
+    assert xxs_checkpoint.read_bytes() == before
+    r = _train_cli(REDWOOD, tmp_path / "fresh.pt", "--resume", fmt="redwood")
+    assert r.exit_code == 2 and "no resume file" in r.stderr and "start without --resume" in r.stderr
+    r = _train_cli(REDWOOD, tmp_path / "fresh.pt", "--resume", "--weights", "nyu-xxs", fmt="redwood")
+    assert r.exit_code == 2 and "give only one" in r.stderr
+    assert list(tmp_path.iterdir()) == []
