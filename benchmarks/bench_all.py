@@ -12,7 +12,7 @@ Performance goals (recorded, not timed tests):
   1. onnxruntime >= 3x the torch backend's fps for XXS at 192x256;
   2. the bench process's peak RSS <= 150 MB for XXS with the onnxruntime backend.
 
-Usage:  python benchmarks/bench_all.py [--runs 50] [--warmup 10] [--profile jetson-nano]
+Usage:  python benchmarks/bench_all.py [--runs 50] [--warmup 10] [--profile jetson-nano] [--threads N]
         [--variants s,xs,xxs] [--datasets nyu,kitti] [--out benchmarks/results]
 """
 import argparse
@@ -58,9 +58,12 @@ def main(argv=None):
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--warmup", type=int, default=10)
     ap.add_argument("--profile", default="jetson-nano")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="Override min(profile cores, cores available), e.g. 1 on a shared, loaded machine.")
     ap.add_argument("--variants", default="s,xs,xxs")
     ap.add_argument("--datasets", default="nyu,kitti")
     ap.add_argument("--out", default=str(HERE / "results"))
+    ap.add_argument("--note", default="", help="A paragraph for bench.md about the conditions of this run.")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -74,7 +77,7 @@ def main(argv=None):
                 t0 = time.perf_counter()
                 try:
                     r = run_benchmark(profile, variant=variant, dataset=dataset, weights=weights_for(variant, dataset),
-                                      backend=backend, runs=args.runs, warmup=args.warmup)
+                                      backend=backend, runs=args.runs, warmup=args.warmup, threads=args.threads)
                 except MeterEdgeError as exc:
                     print("%s %s %s: %s" % (variant, dataset, backend, exc), file=sys.stderr)
                     continue
@@ -100,7 +103,7 @@ def main(argv=None):
     meta = {"started": started, "profile": profile.name, "host": platform.node(), "machine": platform.machine(),
             "cpu": _cpu_name(), "cores_available": available_cores(), "loadavg_before": [round(x, 2) for x in load_before],
             "loadavg_after": [round(x, 2) for x in os.getloadavg()], "python": platform.python_version(),
-            "runs": args.runs, "warmup": args.warmup, "versions": reports[0].get("versions", {})}
+            "runs": args.runs, "warmup": args.warmup, "threads_override": args.threads, "note": args.note, "versions": reports[0].get("versions", {})}
     goals = evaluate_goals(rows)
     write_csv(out / "bench.csv", rows)
     (out / "bench.json").write_text(json.dumps({"meta": meta, "goals": goals, "reports": reports}, indent=2) + "\n")
@@ -154,12 +157,17 @@ def write_markdown(path, rows, meta, goals):
         "# METER benchmark: every variant x input size x backend",
         "",
         "**Host figures, not device fps.** Recorded with `python benchmarks/bench_all.py` on %s (%s, %d cores "
-        "available to the process, load average %s before, %s after), profile `%s` emulated: onnxruntime CPU with "
-        "min(profile cores, cores available) threads, %d warm-up + %d timed single-image runs, fps = 1000 / mean "
+        "available to the process, load average %s before, %s after), profile `%s` emulated: onnxruntime CPU (and torch) with "
+        "%s threads, %d warm-up + %d timed single-image runs, fps = 1000 / mean "
         "latency; peak RSS is the measuring process's VmHWM. The paper's fps columns are PyTorch on the boards' GPUs."
         % (meta["started"], meta["cpu"], meta["cores_available"], meta["loadavg_before"], meta["loadavg_after"],
-           meta["profile"], meta["warmup"], meta["runs"]),
+           meta["profile"], "%d (--threads)" % meta["threads_override"] if meta["threads_override"] else
+           "min(profile cores, cores available)", meta["warmup"], meta["runs"]),
         "",
+    ]
+    if meta.get("note"):
+        lines += [meta["note"], ""]
+    lines += [
         "Weights: the official checkpoints for XXS (../shared/weights), random init for S and XS: speed and memory "
         "do not depend on the weight values. Versions: %s." % ", ".join(
             "%s %s" % (k, v) for k, v in sorted(meta["versions"].items()) if v),
@@ -187,9 +195,10 @@ def write_markdown(path, rows, meta, goals):
             format(r["params"], ",") if r["params"] else "-", r["macs_g"] or 0, r["macs_paper_g"] or 0,
             r["paper_fps_nano"], r["paper_fps_tx1"]))
     lines += ["", "![fps against MACs](bench_fps_vs_macs.png)", "",
-              "Reproduce: `python benchmarks/bench_all.py --runs %d --warmup %d`; one row alone: "
+              "Reproduce: `python benchmarks/bench_all.py --runs %d --warmup %d%s`; one row alone: "
               "`meter-edge bench --profile %s --variant xxs --dataset nyu --backend onnxruntime`."
-              % (meta["runs"], meta["warmup"], meta["profile"]), ""]
+              % (meta["runs"], meta["warmup"],
+                 " --threads %d" % meta["threads_override"] if meta["threads_override"] else "", meta["profile"]), ""]
     Path(path).write_text("\n".join(lines))
 
 

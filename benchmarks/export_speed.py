@@ -35,8 +35,12 @@ def main(argv=None) -> int:
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
 
+    import os
+
     import onnxruntime as ort
     import torch
+
+    load_before = round(os.getloadavg()[0], 2)
 
     from meter_edge.onnx_export import export_onnx
     from meter_edge.sizes import parse_input_size
@@ -55,14 +59,26 @@ def main(argv=None) -> int:
         so.inter_op_num_threads = 1
         return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
-    sessions = {"plain": session(plain.path), "optimized": session(fast.path)}
+    # The per-head attention form (export_modules, attention="per_head"), for the record.
+    import onnx
+
+    from meter_edge.export_modules import to_export_form
+    from meter_edge.graph_opt import optimize_graph
+    from meter_edge.model import create_model
+    from meter_edge.onnx_export import torch_export
+
+    model = create_model(args.variant, weights=str(weights) if "weights" in kw else None)
+    per_head = tmp / "per_head.onnx"
+    torch_export(to_export_form(model, "per_head"), size, per_head)
+    onnx.save(optimize_graph(onnx.load(str(per_head))), str(per_head))
+    sessions = {"plain": session(plain.path), "optimized": session(fast.path), "per_head": session(per_head)}
     x = np.random.default_rng(0).standard_normal((1, 3) + tuple(size), dtype=np.float32)
     for s in sessions.values():
         for _ in range(20):
             s.run(None, {"image": x})
     times = {k: [] for k in sessions}
     for r in range(args.rounds):
-        order = list(sessions) if r % 2 == 0 else list(sessions)[::-1]
+        order = list(sessions) if r % 2 == 0 else list(sessions)[::-1]  # alternate, and alternate the order
         for k in order:
             s = sessions[k]
             for _ in range(args.runs):
@@ -77,12 +93,14 @@ def main(argv=None) -> int:
 
     res = {k: stats(v) for k, v in times.items()}
     speedup = res["plain"]["median_ms"] / res["optimized"]["median_ms"]
+    speedup_ph = res["plain"]["median_ms"] / res["per_head"]["median_ms"]
     out = {
         "what": "METER-%s %dx%d, onnxruntime CPU provider, plain torch.onnx.export vs export_onnx(optimize=True)"
                 % (args.variant, size[0], size[1]),
         "weights": weights.name if "weights" in kw else "random init",
         "threads": args.threads, "rounds": args.rounds, "runs_per_round": args.runs,
-        "results": res, "speedup_median": round(speedup, 3),
+        "results": res, "speedup_median": round(speedup, 3), "speedup_median_per_head": round(speedup_ph, 3),
+        "load_average_1m_before": load_before,
         "ops_plain": plain.ops, "ops_optimized": fast.ops,
         "gate_max_abs_optimized": max(o.max_abs for o in fast.gate.outputs),
         "onnxruntime": ort.__version__, "torch": torch.__version__, "python": platform.python_version(),

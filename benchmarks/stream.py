@@ -22,7 +22,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
@@ -85,11 +84,12 @@ def run_streamed(est, frames, sink, queue_size: int):
     return rep.fps, ms
 
 
-def bench(model: Path, frames, threads, repeats: int, queue_size: int, folder: Path):
+def bench(model: Path, frames, threads, repeats: int, queue_size: int, folder: Path, spin: bool = True):
     from meter_edge.runtime.estimator import DepthEstimator
     from meter_edge.runtime.stream import measure_bare_fps
 
-    est = DepthEstimator(model, providers=["cpu"], threads=threads)
+    config = None if spin else {"session.intra_op.allow_spinning": "0"}
+    est = DepthEstimator(model, providers=["cpu"], threads=threads, session_config=config)
     for img in frames[:5]:  # warm-up of every stage
         est.predict(img)
     results = {"bare": []}  # type: dict
@@ -106,33 +106,41 @@ def bench(model: Path, frames, threads, repeats: int, queue_size: int, folder: P
             results.setdefault("stream/" + sink_kind, []).append(fps)
             stage_ms[sink_kind] = ms
     med = {k: statistics.median(v) for k, v in results.items()}
-    return {"threads": threads, "median_fps": {k: round(v, 2) for k, v in med.items()},
+    return {"threads": threads, "spin": spin, "median_fps": {k: round(v, 2) for k, v in med.items()},
             "all_fps": {k: [round(x, 2) for x in v] for k, v in results.items()},
             "ratio_to_bare": {k: round(v / med["bare"], 3) for k, v in med.items() if k != "bare"},
+            # Each repeat measures bare and stream back to back, so the ratio within a repeat sees
+            # (nearly) the same load from the machine's other users: the robust number here.
+            "paired_ratio_median": {k: round(statistics.median([a / b for a, b in zip(v, results["bare"])]), 3)
+                                    for k, v in results.items() if k != "bare"},
             "stream_stage_ms": {k: {s: round(x, 2) for s, x in v.items()} for k, v in stage_ms.items()}}
 
 
 def write_report(data: dict) -> None:
     (HERE / "stream.json").write_text(json.dumps(data, indent=2) + "\n")
     lines = ["# Stream mode vs bare model (benchmarks/stream.py)", "",
-             "Machine: %s, %d CPUs visible, Python %s, onnxruntime %s, CPUExecutionProvider. Date: %s." % (
-                 data["machine"], data["cpus"], data["python"], data["onnxruntime"], data["date"]),
+             "Machine: %s, %d CPUs visible, Python %s, onnxruntime %s, CPUExecutionProvider. Date: %s. "
+             "1-minute load average before/after: %s (other users of the same cores)." % (
+                 data["machine"], data["cpus"], data["python"], data["onnxruntime"], data["date"],
+                 " / ".join(str(v) for v in data["load_average_before_after"])),
              "Model: %s; %d in-memory frames of %s; queue size %d; median of %d interleaved repeats." % (
                  data["model"], data["frames"], data["frame_size"], data["queue_size"], data["repeats"]),
              "Goal (issue 4): stream fps >= 0.8x bare fps.", "",
-             "| ORT threads | bare fps | sequential, no sink | stream, no sink | sequential, video | stream, video "
-             "| stream/bare (no sink) | stream/bare (video) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| ORT threads | spinning | bare fps | sequential, no sink | stream, no sink | sequential, video | stream, video "
+             "| stream/bare (no sink) | stream/bare (video) | paired stream/bare (no sink) | paired stream/bare (video) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in data["runs"]:
-        m, q = r["median_fps"], r["ratio_to_bare"]
-        lines.append("| %s | %.1f | %.1f | %.1f | %.1f | %.1f | %.2f | %.2f |" % (
-            r["threads"] if r["threads"] else "default", m["bare"], m["sequential/none"], m["stream/none"],
-            m["sequential/video"], m["stream/video"], q["stream/none"], q["stream/video"]))
+        m, q, pr = r["median_fps"], r["ratio_to_bare"], r["paired_ratio_median"]
+        lines.append("| %s | %s | %.1f | %.1f | %.1f | %.1f | %.1f | %.2f | %.2f | %.2f | %.2f |" % (
+            r["threads"] if r["threads"] else "default", "on" if r["spin"] else "off", m["bare"], m["sequential/none"], m["stream/none"],
+            m["sequential/video"], m["stream/video"], q["stream/none"], q["stream/video"], pr["stream/none"],
+            pr["stream/video"]))
     lines += ["", "Per-stage mean ms inside stream mode (each stage on its own thread, so they overlap; "
               "cpu_per_frame is the CPU time of all threads, wall_per_frame the time between finished frames):", ""]
     for r in data["runs"]:
         for sink, ms in r["stream_stage_ms"].items():
-            lines.append("- threads %s, sink %s: %s" % (r["threads"] or "default", sink,
+            lines.append("- threads %s, spinning %s, sink %s: %s" % (r["threads"] or "default",
+                                                                     "on" if r["spin"] else "off", sink,
                                                         ", ".join("%s %.2f" % kv for kv in ms.items())))
     lines += ["", data["note"], ""]
     (HERE / "stream.md").write_text("\n".join(lines))
@@ -149,12 +157,15 @@ def main() -> None:
     args = ap.parse_args()
     import onnxruntime
 
+    load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         model = args.model or export_model(folder)
         frames = load_frames(args.frames)
-        runs = [bench(model, frames, t, args.repeats, args.queue_size, folder) for t in args.threads]
+        runs = [bench(model, frames, t, args.repeats, args.queue_size, folder, spin)
+                for t in args.threads for spin in ((True, False) if t > 1 else (True,))]
     data = {"machine": platform.processor() or platform.machine(), "cpus": len(os.sched_getaffinity(0)),
+            "load_average_before_after": [round(load_before, 2), round(os.getloadavg()[0], 2)],
             "python": platform.python_version(), "onnxruntime": onnxruntime.__version__,
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "model": "METER-xxs nyu 192x256 fp32",
             "frames": args.frames, "frame_size": "%dx%d" % (frames[0].shape[1], frames[0].shape[0]),

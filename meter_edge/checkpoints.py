@@ -15,8 +15,11 @@ from .errors import CheckpointError
 from .variants import VARIANTS
 
 
-def load_checkpoint(path: Union[str, Path]) -> Dict[str, torch.Tensor]:
-    """Read a state dict from ``path`` with weights_only=True; raise CheckpointError if unsafe/broken."""
+def load_safely(path: Union[str, Path]):
+    """``torch.load(path, weights_only=True)`` with every failure mapped to a CheckpointError.
+
+    The one place meter-edge calls ``torch.load``: a pickle that would run code is refused.
+    """
     p = Path(path)
     if not p.is_file():
         raise CheckpointError("checkpoint %s does not exist: give a file path or an official name "
@@ -24,7 +27,7 @@ def load_checkpoint(path: Union[str, Path]) -> Dict[str, torch.Tensor]:
     if p.stat().st_size == 0:
         raise CheckpointError("checkpoint %s is empty (0 bytes): download it again" % p)
     try:
-        obj = torch.load(str(p), map_location="cpu", weights_only=True)
+        return torch.load(str(p), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         msg = str(exc).splitlines()[0] if str(exc) else ""
         if "weights_only" in str(exc) or "Unsupported global" in str(exc) or "GLOBAL" in str(exc):
@@ -38,6 +41,12 @@ def load_checkpoint(path: Union[str, Path]) -> Dict[str, torch.Tensor]:
                                   "dicts are accepted" % p) from None
         raise CheckpointError("%s is truncated or not a PyTorch checkpoint (%s): download it again"
                               % (p, first[:160])) from None
+
+
+def load_checkpoint(path: Union[str, Path]) -> Dict[str, torch.Tensor]:
+    """Read a state dict from ``path`` with weights_only=True; raise CheckpointError if unsafe/broken."""
+    p = Path(path)
+    obj = load_safely(p)
     if isinstance(obj, dict) and not _is_state_dict(obj):
         for key in ("state_dict", "model"):
             if isinstance(obj.get(key), dict) and _is_state_dict(obj[key]):

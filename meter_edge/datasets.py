@@ -9,7 +9,7 @@ Formats (``open_dataset(path, format)``; the table is :data:`FORMATS`):
   folder     rgb/ + depth/ paired by file stem; depth PNG/TIFF (16-bit or 8-bit) or .npy, metres =
              value / depth_scale (default 1000: millimetres)
   icl        ICL-NUIM as in ../shared/data: rgb/NNNNN.jpg, depth/NNNNN.png, uint16 millimetres
-  redwood    Redwood RGB-D: the same layout, uint16 millimetres
+  redwood    Redwood RGB-D: the same layout (rgb/, color/ or image/), uint16 millimetres
   tum        TUM RGB-D: a folder with rgb.png + depth.png, or a sequence with rgb.txt/depth.txt
              (associated by nearest timestamp, at most 0.02 s apart); uint16, 5000 per metre
   sun        SUN RGB-D: rgb.jpg + depth.png, or image/ + depth/ sample folders; uint16 rotated
@@ -210,14 +210,14 @@ class ICLDataset(FolderDataset):
 
 
 class RedwoodDataset(FolderDataset):
-    """Redwood indoor RGB-D: rgb/*.jpg (or color/) + depth/*.png, uint16 millimetres."""
+    """Redwood indoor RGB-D: rgb/ (or color/ or image/) + depth/*.png, uint16 millimetres."""
 
     format_name = "redwood"
     depth_dtypes = (np.uint16,)
 
     def __init__(self, root: PathLike, depth_scale: Optional[float] = None):
         root = Path(root)
-        rgb_dir = "color" if (root / "color").is_dir() and not (root / "rgb").is_dir() else "rgb"
+        rgb_dir = next((d for d in ("rgb", "color", "image") if (root / d).is_dir()), "rgb")
         super().__init__(root, depth_scale, rgb_dir=rgb_dir)
 
 

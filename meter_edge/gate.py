@@ -6,15 +6,16 @@ max/mean/median absolute and relative error and the smallest atol (at the given 
 (at the given atol) that would pass; the report has a truth value. Only the CLI turns a failed
 report into an exit code; :func:`meter_edge.onnx_export.export_onnx` raises GateFailedError.
 
-Default tolerances (outputs are depth in cm for NYU and dm for KITTI, values up to ~1000):
-  fp32: atol 1e-2, rtol 1e-3. Measured, ONNX Runtime CPU vs PyTorch 2.13 CPU on the official
-        XXS checkpoints, seeded random inputs and the ../shared/data images: the plain graph
-        differs by at most ~2e-4 (abs), the optimized graph (folded convs, re-laid-out
-        transformer) by at most ~1e-3; 1e-2 cm is 0.1 mm, far below any depth that matters, and
-        a real bug (a wrong weight, a swapped patch) misses it by orders of magnitude.
-  fp16: atol 5.0, rtol 2e-2 (2 %), plus depth metrics of fp16 against the fp32 reference
-        (REL, RMSE in metres, delta1) on real images. FP16 keeps 10 mantissa bits: ~1e-3 relative
-        per op, accumulated over ~60 layers; the measured max rel error is about 1 %.
+Default tolerances (outputs are depth in cm for NYU and dm for KITTI, values up to ~800),
+chosen from measurement (ONNX Runtime 1.32 CPU vs PyTorch 2.13 CPU, the optimized graph,
+seeded random inputs and ../shared/data images, all variants at both datasets' sizes):
+  fp32: atol 1e-2, rtol 1e-4. The official XXS checkpoints differ by at most 4e-4 abs and
+        1.1e-6 rel (every element within rtol 1e-5); seeded random-init S/XS/test models need
+        at most atol 1.5e-3 at rtol 1e-4 (a 7x margin). A single first-layer weight off by
+        10 % already fails it (0.04 cm abs, 1.4e-4 rel).
+  fp16: atol 3.0, rtol 1e-2, plus REL / RMSE (m) / delta1 of fp16 against the fp32 reference
+        on the real images. Official XXS fp16: max 0.75 abs, 2.5e-3 rel (REL 3e-4 on NYU);
+        random-init XS needs atol 1.5 at rtol 1e-2 (a 2x margin).
 
 This module is numpy + onnxruntime only (torch-free), so ``meter-edge check --load-io`` runs on
 a device. The PyTorch reference is a callable passed in by host-side code.
@@ -38,7 +39,7 @@ class Tolerance:
     rtol: float
 
 
-DEFAULT_TOLERANCES = {"fp32": Tolerance(1e-2, 1e-3), "fp16": Tolerance(1.0, 1e-2)}  # type: Dict[str, Tolerance]
+DEFAULT_TOLERANCES = {"fp32": Tolerance(1e-2, 1e-4), "fp16": Tolerance(3.0, 1e-2)}  # type: Dict[str, Tolerance]
 
 
 def resolve_tolerance(precision: str, atol: Optional[float] = None, rtol: Optional[float] = None) -> Tolerance:

@@ -13,7 +13,7 @@
   (Casts inserted), keeping LayerNorm's ReduceMean/Sub/Pow/Sqrt/Div chain and Softmax in fp32
   unless asked otherwise (fp16 LayerNorm after attention can overflow, jetson.md 6.3).
 """
-from typing import Dict, Iterable, List, Optional, Sequence, Set, Tuple
+from typing import Dict, Iterable, List, Sequence, Set
 
 import numpy as np
 

@@ -44,7 +44,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from ._version import __version__
 from .augment import NO_AUGMENT, AugmentConfig, augment, make_rng
 from .cards import ModelCard, get_dataset, official_card
-from .checkpoints import load_checkpoint, load_weights_into
+from .checkpoints import load_checkpoint, load_safely, load_weights_into
 from .datasets import DepthDataset, get_format, open_dataset
 from .errors import CheckpointError, OutputError, UsageError
 from .evaluate import TorchPredictor, evaluate
@@ -207,10 +207,7 @@ def load_resume_state(path: Union[str, Path], variant: str) -> Dict[str, Any]:
     """
     p = Path(path)
     model_sd = load_checkpoint(p)  # validates the file and unwraps "model"
-    try:
-        state = torch.load(str(p), map_location="cpu", weights_only=True)
-    except Exception as exc:  # load_checkpoint already read it, so this is unexpected
-        raise CheckpointError("cannot read resume file %s (%s)" % (p, str(exc).splitlines()[0][:120])) from None
+    state = load_safely(p)
     if not isinstance(state, dict) or state.get("kind") != RESUME_KIND:
         raise CheckpointError("%s is not a meter-edge resume file: resume needs the <output>.resume file "
                               "written by `meter-edge train`" % p)

@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from meter_edge.cli import app
-from meter_edge.runtime.io import read_depth_png, read_image, sample_image_path
+from meter_edge.runtime.io import read_depth_png, read_image
 from meter_edge.runtime.pointcloud import read_ply, resolve_intrinsics
 from meter_edge.runtime.preprocess import cv2
 
@@ -245,6 +245,7 @@ def bad_input_cases(tmp_path, nyu_xxs_onnx):
     (tmp_path / "noimages").mkdir()
     (tmp_path / "noimages" / "a.txt").write_text("x")
     (tmp_path / "junk.avi").write_bytes(b"\x00junk" * 100)
+    make_video(tmp_path / "clip.avi", n=2)
     (tmp_path / "fake.onnx").write_bytes(b"\x08\x07 not onnx")
     m = ["--model", nyu_xxs_onnx]
     return [
@@ -260,6 +261,8 @@ def bad_input_cases(tmp_path, nyu_xxs_onnx):
         ([IMG1, "--model", tmp_path / "nope.onnx"], "nope.onnx does not exist"),
         ([IMG1, "--model", nyu_xxs_onnx, "--variant", "xxs"], "give --model or --variant, not both"),
         ([IMG1, *m, "--max-frames", "3"], "--max-frames applies to a video"),
+        ([IMG1, *m, "--frames"], "--frames applies to a video"),
+        ([tmp_path / "clip.avi", *m, "--pointcloud"], "one PLY per frame: add --frames"),
         ([IMG1, *m, "-o", IMG1], "exists and is not a folder"),
     ]
 

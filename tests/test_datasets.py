@@ -244,3 +244,19 @@ def test_unknown_format_and_option():
         open_dataset(RGBD / "sun", "sun", depth_scale=1000)
     assert set(FORMAT_NAMES) == {"folder", "icl", "redwood", "tum", "sun", "nyu-raw", "nyu-mat", "nyu-csv", "kitti"}
     assert all(f.help for f in FORMATS.values())
+
+
+def test_redwood_color_folder_and_sun_sample_folders(tmp_path):
+    rgb = _write_rgb(tmp_path / "red" / "color" / "000001.png")
+    _write_depth(tmp_path / "red" / "depth" / "000001.png", np.full((8, 10), 1500, np.uint16))
+    ds = open_dataset(tmp_path / "red", "redwood")
+    np.testing.assert_array_equal(ds[0].rgb, rgb)
+    assert ds[0].depth_m[0, 0] == pytest.approx(1.5)
+    # SUN RGB-D's own layout: one folder per sample with image/ and depth/
+    for name, mm in (("kv1/NYU0001", 2000), ("kv2/align_0002", 3000)):
+        _write_rgb(tmp_path / "sun" / name / "image" / "0001.jpg")
+        stored = np.uint16((((mm << 3) | (mm >> 13)) & 0xFFFF))
+        _write_depth(tmp_path / "sun" / name / "depth" / "0001.png", np.full((8, 10), stored, np.uint16))
+    sun = open_dataset(tmp_path / "sun", "sun")
+    assert sun.names == ["kv1/NYU0001", "kv2/align_0002"]
+    assert [sun[i].depth_m[0, 0] for i in range(2)] == [pytest.approx(2.0), pytest.approx(3.0)]

@@ -1,5 +1,6 @@
 """`meter-edge eval` and meter_edge.evaluate: the real checkpoint, ONNX runtime and torch paths."""
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -23,6 +24,17 @@ RECORDED = REPO / "benchmarks" / "eval_icl.json"
 runner = CliRunner()
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Tiny models on a shared 2-core machine: one intra-op thread is as fast alone and does not
+    collapse when other processes load the cores (two spinning OpenMP threads can be 7x slower)."""
+    torch = pytest.importorskip("torch")
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def nyu_onnx(tmp_path_factory):
     onnx_export = pytest.importorskip("meter_edge.onnx_export")
@@ -40,7 +52,7 @@ def test_paper_table_is_the_spec():
 
 @pytest.mark.parametrize("median", [False, True])
 def test_onnx_eval_on_icl_reproduces_the_recorded_figures(nyu_onnx, median):
-    args = ["eval", "--data", str(ICL), "--format", "icl", "--model", str(nyu_onnx), "--json"]
+    args = ["eval", "--data", str(ICL), "--format", "icl", "--model", str(nyu_onnx), "--threads", "1", "--json"]
     r = runner.invoke(app, args + (["--median-scaling"] if median else []))
     assert r.exit_code == 0, r.output
     rep = json.loads(r.stdout)
@@ -86,7 +98,8 @@ def test_human_output_and_the_command_as_a_user_types_it():
     r = subprocess.run([sys.executable, "-m", "meter_edge", "eval", "--data", "../shared/data/rgbd/icl_livingroom1",
                         "--format", "icl", "--variant", "xxs",
                         "--weights", "../shared/weights/build_model_best_nyu_xxs",
-                        "--limit", "2"], capture_output=True, text=True, cwd=str(REPO))
+                        "--limit", "2"], capture_output=True, text=True, cwd=str(REPO),
+                       env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert r.returncode == 0, r.stderr
     out = r.stdout
     assert "METER-xxs (nyu card, torch" in out and "2 images evaluated" in out

@@ -101,3 +101,33 @@ def test_unopenable_video_and_camera(tmp_path):
 
 def test_bare_fps_is_positive(est, images):
     assert measure_bare_fps(est, images[0], frames=3, warmup=1) > 0
+
+
+def test_ctrl_c_ends_a_stream_and_keeps_the_recording(est, images, tmp_path):
+    """A real SIGINT to the main thread (what Ctrl-C sends) mid-stream: queued frames finish,
+    the video is closed and playable, nothing partial is left."""
+    import signal
+    import threading
+
+    from meter_edge.runtime.batch import OutputOptions, run_video
+
+    small = [cv2.resize(im, (160, 120), interpolation=cv2.INTER_AREA) for im in images]
+    path = make_video(tmp_path / "long.avi", small * 15)  # 60 frames
+    main = threading.main_thread().ident
+
+    def progress(i):
+        if i == 3:
+            signal.pthread_kill(main, signal.SIGINT)
+
+    out = tmp_path / "out"
+    out.mkdir()
+    report = run_video(est, VideoSource(path), "long", out, OutputOptions(), progress=progress)
+    assert report.stream.interrupted
+    n = report.items[0].frames
+    assert 4 <= n < 60
+    cap = cv2.VideoCapture(str(out / "long_color.avi"))
+    got = 0
+    while cap.read()[0]:
+        got += 1
+    assert got == n
+    assert sorted(p.name for p in out.iterdir()) == ["long_color.avi"]

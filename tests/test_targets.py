@@ -1,7 +1,6 @@
 """Target profiles: the bundled files, lookup by name and path, and every kind of bad file."""
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 import pytest

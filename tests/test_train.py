@@ -27,6 +27,17 @@ IMAGE = SHARED / "data" / "images" / "nyu_test" / "1_image.png"
 runner = CliRunner()
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Tiny models on a shared 2-core machine: one intra-op thread is as fast alone and does not
+    collapse when other processes load the cores (two spinning OpenMP threads can be 7x slower)."""
+    torch = pytest.importorskip("torch")
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def _cfg(out, **kw):
     base = dict(data=str(REDWOOD), format="redwood", variant="test", output=str(out), epochs=12, batch_size=2,
                 lr=2e-2, input_size=(64, 64), val_fraction=0.0, augment=False, seed=0)
@@ -120,7 +131,8 @@ def test_masked_area_resize_ignores_holes():
 
 # --- the CLI, as a user types it; export and inference of the result ------------------------------
 
-def _cli(*args, env=None):
+def _cli(*args):
+    env = dict(os.environ, OMP_NUM_THREADS="1")      # see _one_torch_thread
     return subprocess.run([sys.executable, "-m", "meter_edge", *args], capture_output=True, text=True,
                           cwd=str(REPO), env=env)
 

@@ -1,4 +1,5 @@
 """`meter-edge bench`: latency, fps and peak memory on a target profile. Torch-free at import."""
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
@@ -7,16 +8,11 @@ import typer
 from .. import bench as b
 from . import _common as c
 
-HELP = """Benchmark a METER model the way trtexec reports it: warm-up, timed single-image runs,
-latency mean/p50/p90/p99, fps = 1000/mean, the process's peak memory against the profile's
-budget, and the paper's fps for the same board, variant and dataset.
+HELP = """Benchmark a METER model the way trtexec reports it: warm-up, timed single-image runs, latency mean/p50/p90/p99, fps = 1000/mean, the process's peak memory against the profile's budget, and the paper's fps for the same board, variant and dataset.
 
-On a host this emulates the board: onnxruntime CPU with min(profile cores, cores here) threads,
-held to the profile's memory budget. These are host figures, not device fps. On a Jetson
-(detected) `--backend auto` uses TensorRT at the profile's precision.
+On a host this emulates the board: onnxruntime CPU with min(profile cores, cores here) threads, held to the profile's memory budget. These are host figures, not device fps. On a Jetson (detected) `--backend auto` uses TensorRT at the profile's precision.
 
-Without --model, --variant (default xxs, the paper's headline model) is exported once into $METER_EDGE_HOME/models (needs torch),
-with the official checkpoint when cached, else random init (speed does not depend on it).
+Without --model, --variant (default xxs, the paper's headline model) is exported once into $METER_EDGE_HOME/models (needs torch), with the official checkpoint when cached, else random init (speed does not depend on it).
 
 Examples:
 
@@ -32,13 +28,10 @@ Examples:
 """
 
 
+BackendChoice = Enum("BackendChoice", {n: n for n in b.BACKEND_CHOICES}, type=str)
 
 
 def register(app: typer.Typer) -> None:
-    from enum import Enum
-
-    BackendChoice = Enum("BackendChoice", {n: n for n in b.BACKEND_CHOICES}, type=str)
-
     @c.command(app, "bench", help=HELP)
     def bench(
         profile: Optional[str] = typer.Option(None, "--profile", "-p",

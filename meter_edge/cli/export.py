@@ -54,8 +54,8 @@ def register(app: typer.Typer) -> None:
         output: Optional[Path] = typer.Option(None, "--output", "-o", help="Where to write the .onnx file."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file."),
         image: Optional[List[Path]] = typer.Option(None, "--image", "-i", help="Real image(s) for the gate (repeat)."),
-        atol: Optional[float] = typer.Option(None, "--atol", help="Gate absolute tolerance (fp32 1e-2, fp16 1.0)."),
-        rtol: Optional[float] = typer.Option(None, "--rtol", help="Gate relative tolerance (fp32 1e-3, fp16 1e-2)."),
+        atol: Optional[float] = typer.Option(None, "--atol", help="Gate absolute tolerance (fp32 1e-2, fp16 3.0)."),
+        rtol: Optional[float] = typer.Option(None, "--rtol", help="Gate relative tolerance (fp32 1e-4, fp16 1e-2)."),
         as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
     ) -> None:
         from ..gate import GateFailedError

@@ -14,16 +14,16 @@ from . import _common as c
 HELP = """Run a METER model on images, folders, a video or a camera and write depth maps.
 
 Per image, in the output folder: STEM.npy (float32 metres at the input's size),
-STEM_depth.png (uint16 millimetres, 0 = invalid), STEM_color.png (plasma reversed: near is
+STEM_depth.png (uint16 millimetres; 0 = invalid or beyond 65.5 m), STEM_color.png (plasma reversed: near is
 bright), and on request STEM_side.png (--side-by-side) and STEM.ply (--pointcloud).
 A video (or --camera N) gives STEM_color.avi (and STEM_side.avi), with --frames also every
 frame's files in STEM_frames/. Without --output-dir a new folder depth-YYYYmmdd-HHMMSS is made
 here and printed.
 
 The model: --model FILE.onnx (exported by `meter-edge export`; its card says how to feed it),
-or --variant/--dataset, which uses $METER_EDGE_HOME/models/<dataset>-<variant>.onnx and
-exports it there first on a host with torch. An ONNX file without a card needs --input-size,
---normalize and --unit.
+or --variant/--dataset, which uses $METER_EDGE_HOME/models/<dataset>-<variant>.onnx (or what
+`meter-edge export` wrote to ./export/), exporting it into the cache first on a host with
+torch. An ONNX file without a card needs --input-size, --normalize and --unit.
 
 Exit codes: 0 all written; 1 some inputs failed (reported, skipped; the others written);
 2 nothing written (bad arguments, model or output folder).
@@ -97,8 +97,13 @@ def register(app: typer.Typer) -> None:
         if sample:
             names.append(str(sample_image_path()))
         plan = batch.collect_inputs(names, camera=camera)
-        if max_frames is not None and not (plan.videos or plan.camera is not None):
+        streams = bool(plan.videos) or plan.camera is not None
+        if max_frames is not None and not streams:
             raise UsageError("--max-frames applies to a video or --camera input")
+        if frames and not streams:
+            raise UsageError("--frames applies to a video or --camera input")
+        if pointcloud and streams and not frames:
+            raise UsageError("--pointcloud on a video or camera writes one PLY per frame: add --frames")
         say = _Say(as_json)
         estimator = _load_estimator(model, c.enum_value(variant), c.enum_value(dataset), providers, threads,
                                     input_size, c.enum_value(normalize), c.enum_value(unit), depth_cap, say)
@@ -145,6 +150,7 @@ def _load_estimator(model: Optional[Path], variant: Optional[str], dataset: Opti
                     normalize: Optional[str], unit: Optional[str], depth_cap: Optional[float], say: Any):
     from ..runtime.estimator import DepthEstimator
     from ..runtime.models import ensure_model
+    from ..runtime.stream import STREAM_SESSION_CONFIG
     from ..sizes import parse_input_size
 
     if model is not None and variant is not None:
@@ -167,7 +173,8 @@ def _load_estimator(model: Optional[Path], variant: Optional[str], dataset: Opti
         overrides["depth_cap_m"] = depth_cap
     plist = [p.strip() for p in providers.split(",") if p.strip()] if providers else None
     return DepthEstimator(model, providers=plist, threads=threads, card_options=card_options,
-                          card_overrides={k: v for k, v in overrides.items() if v is not None} or None)
+                          card_overrides={k: v for k, v in overrides.items() if v is not None} or None,
+                          session_config=STREAM_SESSION_CONFIG)
 
 
 def _output_dir(output_dir: Optional[Path]):
@@ -219,7 +226,7 @@ class _Bar:
         self._progress = None
 
     def __enter__(self) -> "_Bar":
-        if not self.disabled:
+        if not self.disabled and sys.stderr.isatty():  # a log file gets the closing line only
             from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 

@@ -9,7 +9,6 @@ light. Pure numpy ray casting, deterministic, so the PNG can be rebuilt and chec
 
 ``render_room()`` also returns the true z-depth in metres of every pixel. Torch-free, Python 3.8.
 """
-from pathlib import Path
 from typing import List, Tuple
 
 import numpy as np

@@ -51,13 +51,17 @@ class OnnxRuntimeRunner:
 
     threads: intra-op threads (None: onnxruntime's default, one per physical core).
     provider_options: per-provider option dicts, e.g. TensorRT engine cache settings.
+    session_config: onnxruntime session config entries, e.g.
+    ``{"session.intra_op.allow_spinning": "0"}`` so idle worker threads sleep instead of spinning
+    (stream mode: the other stages need those cores).
     """
 
     name = "onnxruntime"
 
     def __init__(self, model_path: Union[str, Path], *, providers: Optional[Sequence[str]] = None,
                  threads: Optional[int] = None,
-                 provider_options: Optional[Dict[str, Dict[str, Any]]] = None) -> None:
+                 provider_options: Optional[Dict[str, Dict[str, Any]]] = None,
+                 session_config: Optional[Dict[str, str]] = None) -> None:
         ort = require("onnxruntime", "running an ONNX model")
         path = Path(model_path)
         if not path.is_file():
@@ -69,6 +73,8 @@ class OnnxRuntimeRunner:
                 raise UsageError("threads must be at least 1, got %d" % threads)
             opts.intra_op_num_threads = int(threads)
             opts.inter_op_num_threads = 1
+        for key, value in (session_config or {}).items():
+            opts.add_session_config_entry(str(key), str(value))
         chosen = choose_providers(providers)
         provider_options = provider_options or {}
         plist = [(p, provider_options[p]) if p in provider_options else p for p in chosen]

@@ -17,7 +17,7 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tupl
 
 import numpy as np
 
-from ..errors import InputError, MeterEdgeError, OutputError, UsageError
+from ..errors import InputError, OutputError, UsageError
 from .colormap import RANGE_MODES, colorize_for, side_by_side
 from .io import (AtomicVideoWriter, IMAGE_EXTENSIONS, check_writable_dir, is_image_path, is_video_path,
                  read_image, write_depth_png, write_image, write_npy)

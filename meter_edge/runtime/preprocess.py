@@ -64,15 +64,28 @@ def resize_rgb(image: np.ndarray, size_hw: Tuple[int, int], interpolation: str) 
     return cv2.resize(image, (w, h), interpolation=cv2_flag(interpolation))
 
 
+def _sequential_sum(x: np.ndarray) -> np.ndarray:
+    """Per-channel float32 sum of an (H, W, 3) image, pixel after pixel in row-major order."""
+    return np.cumsum(x.reshape(-1, x.shape[-1]), axis=0, dtype=np.float32)[-1]
+
+
 def normalize(x: np.ndarray, how: str) -> np.ndarray:
     """(H, W, 3) float32 in [0, 1] -> normalized as the card's ``normalization`` says."""
     if how == "unit":
         return x
     if how == "standardize":
-        # float32 statistics, as the reference recipe computes them (numpy on a float32 image)
-        mean = x.mean(axis=(0, 1))
-        std = x.std(axis=(0, 1))
-        return (x - mean) / np.maximum(std, np.float32(1e-6))
+        # float32 statistics, as the reference recipe computes them: numpy's x.mean(axis=(0, 1))
+        # and x.std(axis=(0, 1)) on the float32 image, which add the pixels one after another in
+        # float32 (no pairwise summation when the reduced axes are the outer ones). Spelled out
+        # here bit-identically but ~2x cheaper, because stream mode is CPU-bound on a Nano:
+        # x - mean is computed once (numpy's std recomputes the mean), and the running float32
+        # sum is taken from cumsum, which adds in the same order with a faster loop.
+        # tests/test_runtime_preprocess.py checks the bits against x.mean / x.std.
+        n = x.shape[0] * x.shape[1]
+        mean = _sequential_sum(x) / n
+        centred = x - mean
+        std = np.sqrt(_sequential_sum(np.multiply(centred, centred)) / n)
+        return np.divide(centred, np.maximum(std, np.float32(1e-6)), out=centred)
     if how == "imagenet":
         return (x - IMAGENET_MEAN) / IMAGENET_STD
     raise InputError("unknown normalization %r" % how)

@@ -24,6 +24,10 @@ from .io import quiet_opencv
 from .preprocess import cv2
 
 STAGES = ("decode", "preprocess", "inference", "postprocess", "write")
+# onnxruntime's idle intra-op workers spin by default, burning the cores the decode and write
+# threads need; benchmarks/stream.md shows stream fps with 2 threads going from 0.66x to 0.86x
+# of the bare model's when they sleep instead. Pass as DepthEstimator(..., session_config=...).
+STREAM_SESSION_CONFIG = {"session.intra_op.allow_spinning": "0"}
 _END = object()
 
 # A source yields (key, image) pairs; an image that could not be read is yielded as

@@ -4,8 +4,9 @@ Importable without TensorRT (py3.8, torch-free): ``tensorrt`` and ``pycuda`` are
 inside :func:`build_engine` and :class:`TensorRTRunner`, and a missing one raises
 BackendUnavailableError saying what to install.
 
-Two device paths, because JetPack 4.6 ships TensorRT's Python bindings for python3.6 only:
-- native: ``tensorrt`` + ``pycuda`` (system python3.6 on the board, or JetPack 5/6);
+Two device paths, because JetPack 4.6 ships TensorRT's Python bindings for python3.6 only, which
+cannot run meter-edge (Python >= 3.8):
+- native: ``tensorrt`` + ``pycuda`` (JetPack 5/6, or a python3.8 with rebuilt bindings);
 - onnxruntime's TensorRT execution provider (the Python 3.8 container of Dockerfile.jetson),
   configured by :func:`ort_tensorrt_provider_options` with its own engine cache.
 

@@ -1,0 +1,175 @@
+"""ONNX rewrite passes and export-only modules: each is exact (checked with real onnxruntime
+sessions / PyTorch), and the exported graphs contain only ops TensorRT 8.2's parser takes."""
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx import TensorProto, helper, numpy_helper
+
+from meter_edge import graph_opt
+from meter_edge.onnx_export import export_onnx
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+NYU_XXS = SHARED / "weights" / "build_model_best_nyu_xxs"
+
+
+def _run(model, x):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL  # test the graph, not ORT's fusions
+    s = ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    return s.run(None, {"x": x})[0]
+
+
+def _model(nodes, inits, out_shape, in_shape=(1, 4, 9, 11)):
+    g = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, list(in_shape))],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, list(out_shape))],
+                          [numpy_helper.from_array(v.astype(np.float32), k) for k, v in inits.items()])
+    return helper.make_model(g, opset_imports=[helper.make_opsetid("", 13)])
+
+
+RNG = np.random.default_rng(0)
+X = RNG.standard_normal((1, 4, 9, 11)).astype(np.float32)
+
+
+@pytest.mark.parametrize("with_bias", [False, True])
+def test_fold_conv_pairs_is_exact(with_bias):
+    inits = {"w3": RNG.standard_normal((6, 4, 3, 3)), "w1": RNG.standard_normal((5, 6, 1, 1)),
+             "b1": RNG.standard_normal(5), "b3": RNG.standard_normal(6)}
+    first = ["x", "w3", "b3"] if with_bias else ["x", "w3"]
+    m = _model([helper.make_node("Conv", first, ["t"], pads=[1, 1, 1, 1], strides=[2, 2]),
+                helper.make_node("Conv", ["t", "w1", "b1"], ["y"])], inits, (1, 5, 5, 6))
+    want = _run(m, X)
+    assert graph_opt.fold_conv_pairs(m) == 1
+    assert [n.op_type for n in m.graph.node] == ["Conv"]
+    assert {t.name for t in m.graph.initializer} == {n for n in m.graph.node[0].input[1:]}  # old weights gone
+    onnx.checker.check_model(m, full_check=True)
+    np.testing.assert_allclose(_run(m, X), want, rtol=1e-5, atol=1e-5)
+
+
+def test_fold_conv_pairs_leaves_pairs_with_activation_or_fanout():
+    inits = {"w3": RNG.standard_normal((6, 4, 3, 3)), "w1": RNG.standard_normal((5, 6, 1, 1))}
+    relu = _model([helper.make_node("Conv", ["x", "w3"], ["t"], pads=[1, 1, 1, 1]),
+                   helper.make_node("Relu", ["t"], ["r"]),
+                   helper.make_node("Conv", ["r", "w1"], ["y"])], inits, (1, 5, 9, 11))
+    assert graph_opt.fold_conv_pairs(relu) == 0
+    fan = _model([helper.make_node("Conv", ["x", "w3"], ["t"], pads=[1, 1, 1, 1]),
+                  helper.make_node("Conv", ["t", "w1"], ["u"]),
+                  helper.make_node("Add", ["t", "t"], ["v"]),
+                  helper.make_node("Concat", ["u", "v"], ["y"], axis=1)], inits, (1, 11, 9, 11))
+    assert graph_opt.fold_conv_pairs(fan) == 0
+
+
+def test_conv_transpose_output_padding_becomes_slice_exactly():
+    w = RNG.standard_normal((4, 3, 3, 3))
+    m = _model([helper.make_node("ConvTranspose", ["x", "w"], ["y"], strides=[2, 2], pads=[1, 1, 1, 1],
+                                 output_padding=[1, 1])], {"w": w}, (1, 3, 18, 22))
+    want = _run(m, X)
+    assert want.shape == (1, 3, 18, 22)
+    assert graph_opt.rewrite_conv_transpose_output_padding(m) == 1
+    ops = [n.op_type for n in m.graph.node]
+    assert ops == ["ConvTranspose", "Slice"]
+    attrs = {a.name for a in m.graph.node[0].attribute}
+    assert "output_padding" not in attrs and "pads" not in attrs
+    m = onnx.shape_inference.infer_shapes(m, strict_mode=True)
+    onnx.checker.check_model(m, full_check=True)
+    np.testing.assert_allclose(_run(m, X), want, rtol=1e-6, atol=1e-6)
+
+
+def test_split_concat_convs_is_exact():
+    inits = {"w": RNG.standard_normal((5, 7, 3, 3)), "b": RNG.standard_normal(5), "wa": RNG.standard_normal((3, 4, 1, 1))}
+    m = _model([helper.make_node("Conv", ["x", "wa"], ["a"]),
+                helper.make_node("Concat", ["a", "x"], ["c"], axis=1),
+                helper.make_node("Conv", ["c", "w", "b"], ["y"], pads=[1, 1, 1, 1])], inits, (1, 5, 9, 11))
+    want = _run(m, X)
+    assert graph_opt.split_concat_convs(m) == 1
+    assert [n.op_type for n in m.graph.node] == ["Conv", "Conv", "Conv", "Add"]
+    onnx.checker.check_model(m, full_check=True)
+    np.testing.assert_allclose(_run(m, X), want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("attention", ["reference", "per_head"])
+def test_export_form_equals_the_reference_model(attention):
+    from meter_edge.export_modules import to_export_form
+    from meter_edge.model import create_model
+
+    model = create_model("xxs", weights=str(NYU_XXS))
+    fast = to_export_form(model, attention)
+    x = torch.randn(2, 3, 64, 128, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        want, got = model(x), fast(x)
+    assert got.shape == want.shape == (2, 1, 16, 32)
+    torch.testing.assert_close(got, want, atol=2e-3, rtol=1e-5)
+    assert model.encoder.mvit[0].__class__.__name__ == "METERBlock"    # the reference is untouched
+    with pytest.raises(ValueError, match="unknown attention form"):
+        to_export_form(model, "flash")
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ops")
+    kw = dict(weights=str(NYU_XXS), input_size=(64, 64), gate=False)
+    return {"optimized": export_onnx("xxs", output=d / "o.onnx", **kw),
+            "plain": export_onnx("xxs", output=d / "p.onnx", optimize=False, **kw),
+            "fp16": export_onnx("xxs", output=d / "h.onnx", fp16=True, **kw),
+            "fp16_all": export_onnx("xxs", output=d / "a.onnx", fp16=True, fp16_keep_fp32="none", **kw),
+            "baked": export_onnx("xxs", output=d / "b.onnx", bake_normalization=True, **kw)}
+
+
+@pytest.mark.parametrize("kind", ["optimized", "plain", "fp16", "fp16_all", "baked"])
+def test_opset13_graphs_use_only_ops_tensorrt_82_parses(exported, kind):
+    m = onnx.load(str(exported[kind].path))
+    ops = {n.op_type for n in m.graph.node}
+    assert ops <= graph_opt.TRT82_ALLOWED_OPS, ops - graph_opt.TRT82_ALLOWED_OPS
+    assert not ops & {"LayerNormalization", "NonZero", "GridSample", "Einsum"}
+    assert all(n.domain in ("", "ai.onnx") for n in m.graph.node)
+    assert not any(t.data_type == TensorProto.INT64 and t.dims and np.prod(t.dims) > 64 for t in m.graph.initializer)
+    if kind != "plain":
+        for n in m.graph.node:
+            if n.op_type == "ConvTranspose":
+                assert all(a.name != "output_padding" for a in n.attribute)
+
+
+def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported):
+    opt, plain = exported["optimized"], exported["plain"]
+    assert opt.ops["Conv"] < plain.ops["Conv"]                # 3x3 -> 1x1 pairs folded
+    assert "Concat" not in opt.ops and plain.ops["Concat"] == 6
+    def perms(path):
+        m = onnx.load(str(path))
+        return [list(a.ints) for n in m.graph.node if n.op_type == "Transpose" for a in n.attribute if a.name == "perm"]
+
+    unfold, fold = [0, 3, 5, 2, 4, 1], [0, 5, 3, 1, 4, 2]       # meter_edge.model.unfold_patches / fold_patches
+    assert perms(plain.path).count(unfold) == 3 and perms(plain.path).count(fold) == 3
+    assert unfold not in perms(opt.path) and fold not in perms(opt.path)
+    assert opt.ops["DepthToSpace"] == 3
+
+
+def _precision_of(model, op_type):
+    """Element types feeding the first input of each ``op_type`` node (via value_info/initializers)."""
+    m = onnx.shape_inference.infer_shapes(model)
+    types = {vi.name: vi.type.tensor_type.elem_type for vi in list(m.graph.value_info) + list(m.graph.input)}
+    return [types.get(n.input[0]) for n in m.graph.node if n.op_type == op_type]
+
+
+def test_fp16_keeps_layernorm_and_softmax_in_fp32_unless_told(exported):
+    h = onnx.load(str(exported["fp16"].path))
+    assert set(_precision_of(h, "Softmax")) == {TensorProto.FLOAT}
+    assert set(_precision_of(h, "Pow")) == {TensorProto.FLOAT} and set(_precision_of(h, "Sqrt")) == {TensorProto.FLOAT}
+    assert set(_precision_of(h, "Conv")) == {TensorProto.FLOAT16}
+    assert set(_precision_of(h, "MatMul")) == {TensorProto.FLOAT16}
+    a = onnx.load(str(exported["fp16_all"].path))
+    assert set(_precision_of(a, "Softmax")) == {TensorProto.FLOAT16}
+    assert set(_precision_of(a, "Pow")) == {TensorProto.FLOAT16}
+    assert exported["fp16_all"].ops["Cast"] == 2               # only at the float32 input and output
+    x = np.random.default_rng(0).standard_normal((1, 3, 64, 64)).astype(np.float32)
+    import onnxruntime as ort
+
+    y32 = ort.InferenceSession(str(exported["optimized"].path), providers=["CPUExecutionProvider"]).run(None, {"image": x})[0]
+    for kind in ("fp16", "fp16_all"):
+        y = ort.InferenceSession(str(exported[kind].path), providers=["CPUExecutionProvider"]).run(None, {"image": x})[0]
+        assert y.dtype == np.float32 and y.shape == y32.shape
+        assert float(np.abs(y - y32).max()) < 3.0                  # within the fp16 default atol
