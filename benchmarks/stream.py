@@ -142,7 +142,11 @@ def write_report(data: dict) -> None:
             lines.append("- threads %s, spinning %s, sink %s: %s" % (r["threads"] or "default",
                                                                      "on" if r["spin"] else "off", sink,
                                                         ", ".join("%s %.2f" % kv for kv in ms.items())))
-    lines += ["", data["note"], ""]
+    met = [r for r in data["runs"] if r["paired_ratio_median"]["stream/none"] >= 0.8]
+    lines += ["", "Verdict (paired ratio, no sink, >= 0.8): met in %d of %d configurations%s." % (
+        len(met), len(data["runs"]), (" (%s)" % ", ".join("threads %s spinning %s" % (r["threads"], "on" if r["spin"]
+                                                                                        else "off") for r in met))
+        if met else ""), "", data["note"], ""]
     (HERE / "stream.md").write_text("\n".join(lines))
 
 
@@ -171,7 +175,10 @@ def main() -> None:
             "frames": args.frames, "frame_size": "%dx%d" % (frames[0].shape[1], frames[0].shape[0]),
             "queue_size": args.queue_size, "repeats": args.repeats, "runs": runs,
             "note": "The machine is shared (other engineers' jobs run on the same 2 cores), so absolute fps vary "
-                    "between runs; the ratios of one run are measured interleaved on the same load."}
+                    "between runs; the ratios of one run are measured interleaved on the same load. Stream mode "
+                    "needs the bare model's CPU plus preprocess/postprocess (~4 ms/frame at 640x480) on a second "
+                    "core: when the process gets about one core (cpu_per_frame close to wall_per_frame), the "
+                    "ratio is bounded by inference / (inference + pre + post) whatever the overlap."}
     print(json.dumps(data, indent=2))
     if not args.no_write:
         write_report(data)

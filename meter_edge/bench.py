@@ -472,9 +472,21 @@ def model_facts(card, path: Optional[Path], variant: Optional[str], dataset: Opt
 
 
 def _child_env() -> Dict[str, str]:
+    """The parent's environment; plus the folder holding this meter_edge when it is not a site
+    folder (a source checkout), so the child runs the same code. A site folder is never put on
+    PYTHONPATH: it would come before the standard library there."""
+    import site
+
     env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[1])
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    root = Path(__file__).resolve().parents[1]
+    sites = set()
+    for d in list(getattr(site, "getsitepackages", lambda: [])()) + [site.getusersitepackages()]:
+        try:
+            sites.add(Path(d).resolve())
+        except (OSError, RuntimeError):
+            pass
+    if root not in sites:
+        env["PYTHONPATH"] = str(root) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return env
 
 

@@ -295,7 +295,7 @@ def export_onnx(variant: str, *, dataset: str = "nyu", weights: Any = None, rand
     if side.exists() and not overwrite:
         raise OutputError("%s exists: pass --overwrite to replace it, or choose another --output" % side)
 
-    torch = require("torch", "exporting")
+    require("torch", "exporting")
     onnx = require("onnx", "exporting")
     from .model import create_model
 

@@ -85,7 +85,7 @@ class Profile:
     tensorrt: str
     cuda: str
     cudnn: str
-    os: str
+    os_name: str
     python_system: str
     python_runtime: str
     max_opset: int
@@ -127,7 +127,7 @@ class Profile:
                        "budget_note": self.budget_note},
             "power": {"mode": self.power_mode, "nvpmodel_id": self.nvpmodel_id},
             "software": {"jetpack": self.jetpack, "l4t": self.l4t, "tensorrt": self.tensorrt, "cuda": self.cuda,
-                         "cudnn": self.cudnn, "os": self.os, "python_system": self.python_system,
+                         "cudnn": self.cudnn, "os": self.os_name, "python_system": self.python_system,
                          "python_runtime": self.python_runtime},
             "onnx": {"max_opset": self.max_opset},
             "precision": {"supported": list(self.precisions), "default": self.default_precision, "int8": self.int8},
@@ -289,7 +289,7 @@ def parse_profile(data: Dict[str, Any], source: str) -> Profile:
         memory_total_mb=total, memory_budget_mb=int(budget), budget_note=get("memory", "budget_note", ""),
         power_mode=get("power", "mode"), nvpmodel_id=get("power", "nvpmodel_id"),
         jetpack=get("software", "jetpack"), l4t=get("software", "l4t"), tensorrt=get("software", "tensorrt"),
-        cuda=get("software", "cuda"), cudnn=get("software", "cudnn"), os=get("software", "os"),
+        cuda=get("software", "cuda"), cudnn=get("software", "cudnn"), os_name=get("software", "os"),
         python_system=get("software", "python_system"), python_runtime=get("software", "python_runtime"),
         max_opset=opset, precisions=tuple(supported), default_precision=default,
         int8=get("precision", "int8"), device_tree_model=tuple(models), paper_fps_table=tuple(fps_rows),

@@ -119,6 +119,9 @@ def register(app: typer.Typer) -> None:
             if made and not any(out_dir.iterdir()):
                 out_dir.rmdir()  # nothing written: leave no empty folder behind
         code = report.exit_code()
+        interrupted = report.stream.interrupted and plan.camera is None  # Ctrl-C is how a camera run ends
+        if interrupted:
+            code = 130
         if as_json:
             d = report.to_dict()
             d.update({"model": str(estimator.model_path), "providers": estimator.providers,
@@ -126,6 +129,9 @@ def register(app: typer.Typer) -> None:
             c.print_json(d)
         else:
             _print_summary(report)
+        if interrupted:
+            raise c.fail("interrupted after %d of %d inputs: what was written is complete, the rest was not started"
+                         % (len(report.items), plan.count), 130)
         if code == 2:
             only = report.items[0].error if len(report.items) == 1 else "none of the %d inputs could be read" % len(
                 report.items)

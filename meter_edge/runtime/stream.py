@@ -25,8 +25,8 @@ from .preprocess import cv2
 
 STAGES = ("decode", "preprocess", "inference", "postprocess", "write")
 # onnxruntime's idle intra-op workers spin by default, burning the cores the decode and write
-# threads need; benchmarks/stream.md shows stream fps with 2 threads going from 0.66x to 0.86x
-# of the bare model's when they sleep instead. Pass as DepthEstimator(..., session_config=...).
+# threads need: with 2 threads, stream mode takes ~15 ms of CPU per frame spinning and ~9 ms
+# without (benchmarks/stream.md, cpu_per_frame). Pass as DepthEstimator(..., session_config=...).
 STREAM_SESSION_CONFIG = {"session.intra_op.allow_spinning": "0"}
 _END = object()
 
