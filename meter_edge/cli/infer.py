@@ -63,7 +63,8 @@ def register(app: typer.Typer) -> None:
                                                   help="Output folder (created; default: new depth-<time>/ here)."),
         camera: Optional[int] = typer.Option(None, "--camera", help="Camera device index, e.g. 0 for /dev/video0."),
         sample: bool = typer.Option(False, "--sample", help="Add the bundled sample image to the inputs."),
-        max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Stop a video/camera after N frames."),
+        max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1,
+                                                 help="Stop a video/camera after N frames."),
         side: bool = typer.Option(False, "--side-by-side", help="Also write the input beside the colour map."),
         frames: bool = typer.Option(False, "--frames", help="Video: also write every frame's files."),
         pointcloud: bool = typer.Option(False, "--pointcloud", help="Also write a coloured PLY point cloud."),
@@ -75,13 +76,17 @@ def register(app: typer.Typer) -> None:
         upsampling: Upsampling = typer.Option("bilinear", "--upsampling", help="Depth resize to the input's size."),
         range_: Range = typer.Option("card", "--range",
                                      help="Colour range: the card's fixed min..cap, or per image min..max."),
-        threads: Optional[int] = typer.Option(None, "--threads", min=1, help="onnxruntime intra-op threads."),
+        threads: Optional[int] = typer.Option(None, "--threads", min=1,
+                                              help="onnxruntime intra-op threads (default: CPUs - 1, leaving one "
+                                                   "for decoding and writing)."),
         providers: Optional[str] = typer.Option(None, "--providers",
                                                 help="Comma list, e.g. tensorrt,cuda,cpu (default: best available)."),
         input_size: Optional[str] = typer.Option(None, "--input-size", help="Card-less model: HxW, e.g. 192x256."),
-        normalize: Optional[Normalize] = typer.Option(None, "--normalize", help="Card-less model: input normalization."),
+        normalize: Optional[Normalize] = typer.Option(None, "--normalize",
+                                                      help="Card-less model: input normalization."),
         unit: Optional[Unit] = typer.Option(None, "--unit", help="Card-less model: unit of the raw output."),
-        depth_cap: Optional[float] = typer.Option(None, "--depth-cap", help="Depth cap in metres (overrides the card)."),
+        depth_cap: Optional[float] = typer.Option(None, "--depth-cap",
+                                                  help="Depth cap in metres (overrides the card)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
         as_json: bool = typer.Option(False, "--json", help="Machine-readable report on stdout."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
@@ -156,7 +161,7 @@ def _load_estimator(model: Optional[Path], variant: Optional[str], dataset: Opti
                     normalize: Optional[str], unit: Optional[str], depth_cap: Optional[float], say: Any):
     from ..runtime.estimator import DepthEstimator
     from ..runtime.models import ensure_model
-    from ..runtime.stream import STREAM_SESSION_CONFIG
+    from ..runtime.stream import STREAM_SESSION_CONFIG, stream_threads
     from ..sizes import parse_input_size
 
     if model is not None and variant is not None:
@@ -178,9 +183,9 @@ def _load_estimator(model: Optional[Path], variant: Optional[str], dataset: Opti
     if depth_cap is not None:
         overrides["depth_cap_m"] = depth_cap
     plist = [p.strip() for p in providers.split(",") if p.strip()] if providers else None
-    return DepthEstimator(model, providers=plist, threads=threads, card_options=card_options,
-                          card_overrides={k: v for k, v in overrides.items() if v is not None} or None,
-                          session_config=STREAM_SESSION_CONFIG)
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    return DepthEstimator(model, providers=plist, threads=threads or stream_threads(), card_options=card_options,
+                          card_overrides=overrides or None, session_config=STREAM_SESSION_CONFIG)
 
 
 def _output_dir(output_dir: Optional[Path]):

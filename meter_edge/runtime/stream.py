@@ -28,6 +28,15 @@ STAGES = ("decode", "preprocess", "inference", "postprocess", "write")
 # threads need: with 2 threads, stream mode takes ~15 ms of CPU per frame spinning and ~9 ms
 # without (benchmarks/stream.md, cpu_per_frame). Pass as DepthEstimator(..., session_config=...).
 STREAM_SESSION_CONFIG = {"session.intra_op.allow_spinning": "0"}
+
+
+def stream_threads() -> int:
+    """Default intra-op threads in stream mode: all CPUs but one, which the decode/preprocess and
+    postprocess/write threads need (benchmarks/stream.md: on 2 CPUs, 1 inference thread gives the
+    highest stream fps, 0.87x the bare model's with no sink and 0.84x writing a video)."""
+    from .backends import default_threads
+
+    return max(1, default_threads() - 1)
 _END = object()
 
 # A source yields (key, image) pairs; an image that could not be read is yielded as
