@@ -41,6 +41,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from ._version import __version__
+from .atomic import write_text_atomic
 from .errors import (BackendUnavailableError, BudgetExceededError, InputError, MeterEdgeError, OutputError,
                      UsageError)
 from .targets import Profile, available_cores, detect_jetson, load_profile
@@ -664,16 +665,7 @@ def write_report(report: BenchReport, path: Union[str, Path]) -> Path:
     p = Path(path).expanduser()
     if not p.parent.is_dir():
         raise OutputError("folder %s does not exist: create it or choose another --output" % p.parent)
-    fd, tmp = tempfile.mkstemp(prefix=".%s." % p.name, suffix=".part", dir=str(p.parent))
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(json.dumps(report.to_dict(include_latencies=True), indent=2) + "\n")
-        os.replace(tmp, str(p))
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return p
+    return write_text_atomic(p, json.dumps(report.to_dict(include_latencies=True), indent=2) + "\n")
 
 
 if __name__ == "__main__":

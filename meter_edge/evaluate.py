@@ -9,14 +9,13 @@ truth's resolution (bilinear) and clamped to [min, cap]; valid pixels have groun
 (min, cap] inside the crop; optional per-image median scaling; the mean is over images.
 """
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 
+from .atomic import write_text_atomic
 from .cards import ModelCard, official_card
 from .datasets import DepthDataset, get_format, open_dataset
 from .errors import OutputError, UsageError
@@ -249,10 +248,7 @@ def write_per_image(report: EvalReport, path: Union[str, Path], overwrite: bool 
             lines.append(",".join(_fmt_cell(r.get(c)) for c in cols))
         text = "\n".join(lines) + "\n"
     try:
-        fd, tmp = tempfile.mkstemp(prefix="." + p.name + ".", suffix=".tmp", dir=str(parent))
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, p)
+        write_text_atomic(p, text)
     except OSError as exc:
         raise OutputError("cannot write %s (%s)" % (p, exc.strerror or exc)) from None
     return p

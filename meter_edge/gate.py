@@ -21,14 +21,13 @@ This module is numpy + onnxruntime only (torch-free), so ``meter-edge check --lo
 a device. The PyTorch reference is a callable passed in by host-side code.
 """
 import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from .atomic import atomic_path
 from .cards import ModelCard
 from .errors import InputError, MeterEdgeError, UsageError
 
@@ -299,14 +298,8 @@ def save_io(path: Union[str, Path], cases: Sequence[GateCase], outputs: Sequence
     meta = {"cases": [[c[0], bool(c[2])] for c in cases], "card": card.to_dict(), "providers": list(providers),
             "format": "meter-edge-io/1"}
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    fd, tmp = tempfile.mkstemp(prefix=".%s." % p.name, suffix=".part.npz", dir=str(p.parent))
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, str(p))
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(p) as tmp:  # keeps the .npz suffix, so np.savez writes exactly there
+        np.savez(str(tmp), **arrays)
     return p
 
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
+from .atomic import write_bytes_atomic as write_atomic
 from .cards import CARD_METADATA_KEY, ModelCard, get_dataset, official_card
 from .deps import require
 from .errors import CheckpointError, OutputError, ProfileError, UsageError, WeightsNotFoundError
@@ -33,20 +34,6 @@ MAX_OPSET = 17
 def sidecar_path(onnx_path: Union[str, Path]) -> Path:
     p = Path(onnx_path)
     return p.with_suffix(p.suffix + ".json") if p.suffix != ".onnx" else p.with_suffix(".json")
-
-
-def write_atomic(path: Union[str, Path], data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=".%s." % p.name, suffix=".part", dir=str(p.parent))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, str(p))
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def check_output_path(path: Union[str, Path], overwrite: bool) -> Path:

@@ -30,7 +30,6 @@ processes; rank 0 validates, saves and logs.
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -42,6 +41,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from ._version import __version__
+from .atomic import atomic_path
 from .augment import NO_AUGMENT, AugmentConfig, augment, make_rng
 from .cards import ModelCard, get_dataset, official_card
 from .checkpoints import load_checkpoint, load_safely, load_weights_into
@@ -186,16 +186,8 @@ def _dist_info() -> Tuple[int, int, int]:
 
 def save_atomic(obj: Any, path: Union[str, Path]) -> None:
     """torch.save to a temporary file in ``path``'s folder, then os.replace: never a partial file."""
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=".%s." % p.name, suffix=".part", dir=str(p.parent))
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, str(p))
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp:
+        torch.save(obj, str(tmp))
 
 
 def load_resume_state(path: Union[str, Path], variant: str) -> Dict[str, Any]:

@@ -7,13 +7,13 @@ Files are verified by git blob SHA-1 (the hash GitHub itself stores; from checkp
 """
 import hashlib
 import os
-import tempfile
 import urllib.error
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Union
 
+from .atomic import atomic_path
 from .errors import DownloadError, UsageError, WeightsNotFoundError
 
 AUTHORS_BASE_URL = "https://github.com/lorenzopapa5/METER/raw/main/models/"
@@ -158,10 +158,9 @@ def fetch(name: str, *, force: bool = False, progress: Optional[ProgressCallback
         raise DownloadError("cannot create the cache folder %s (%s): set METER_EDGE_HOME to a writable folder"
                             % (dest.parent, exc.strerror)) from None
     url = ckpt.url
-    fd, tmp = tempfile.mkstemp(prefix=".%s." % ckpt.file, suffix=".part", dir=str(dest.parent))
-    try:
+    with atomic_path(dest) as tmp:  # renamed onto dest only if the block completes
         try:
-            with urllib.request.urlopen(url, timeout=timeout) as resp, os.fdopen(fd, "wb") as out:
+            with urllib.request.urlopen(url, timeout=timeout) as resp, open(str(tmp), "wb") as out:
                 total = resp.headers.get("Content-Length")
                 total = int(total) if total and total.isdigit() else None
                 done = 0
@@ -185,10 +184,6 @@ def fetch(name: str, *, force: bool = False, progress: Optional[ProgressCallback
             raise DownloadError("download of %s from %s has the wrong checksum (git blob SHA-1 %s, expected %s): "
                                 "the mirror serves another file; nothing was saved"
                                 % (ckpt.name, url, got, ckpt.git_blob_sha1))
-        os.replace(tmp, dest)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return dest
 
 

@@ -35,13 +35,7 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
 COMMAND_MODULES = ("info", "weights", "export", "check", "infer", "bench", "profiles", "eval", "train")
 
 for _name in COMMAND_MODULES:
-    try:
-        _mod = importlib.import_module("%s.%s" % (__name__, _name))
-    except ModuleNotFoundError as _exc:  # a command module not written yet
-        if _exc.name != "%s.%s" % (__name__, _name):
-            raise
-        continue
-    _mod.register(app)
+    importlib.import_module("%s.%s" % (__name__, _name)).register(app)
 
 
 def main() -> None:

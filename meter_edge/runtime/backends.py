@@ -13,7 +13,7 @@ import numpy as np
 
 from ..cards import CARD_METADATA_KEY, ModelCard
 from ..deps import require
-from ..errors import BackendUnavailableError, InputError, ModelCardError, UsageError
+from ..errors import BackendUnavailableError, InputError, UsageError
 
 # Preference order when the user does not choose (issue: TensorRT, CUDA, CPU).
 PROVIDER_PREFERENCE = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")

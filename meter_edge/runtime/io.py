@@ -11,14 +11,13 @@ Output formats:
 - colour PNG / JPEG: 8-bit RGB given, written as the file format wants;
 - PLY: see :mod:`meter_edge.runtime.pointcloud`.
 """
-import contextlib
 import os
-import tempfile
 from pathlib import Path
 from typing import Iterator, Optional, Tuple, Union
 
 import numpy as np
 
+from ..atomic import FILE_MODE, atomic_path, temp_path_for, write_bytes_atomic  # noqa: F401 (re-exported)
 from ..errors import InputError, OutputError
 from .preprocess import cv2
 
@@ -30,10 +29,6 @@ VIDEO_EXTENSIONS = (".avi", ".mp4", ".mkv", ".mov", ".webm", ".m4v", ".mpg", ".m
 MAX_DEPTH_PNG_M = 65.535  # uint16 millimetres
 SAMPLE_IMAGE_NAME = "sample_room.png"
 
-# mkstemp makes 0600 files; outputs get the permissions a plain open() would give them.
-_UMASK = os.umask(0)
-os.umask(_UMASK)
-FILE_MODE = 0o666 & ~_UMASK
 
 
 def quiet_opencv() -> None:
@@ -156,44 +151,6 @@ def check_writable_dir(folder: PathLike, create: bool = True) -> Path:
     if not os.access(str(d), os.W_OK | os.X_OK):
         raise OutputError("folder %s is not writable: choose another --output-dir" % d)
     return d
-
-
-def temp_path_for(path: PathLike) -> Path:
-    """A new empty temporary file next to ``path`` that keeps its extension
-    (``.name.XXXX.part.png``: encoders choose the format from it). Raises OutputError when the
-    folder cannot be written."""
-    p = Path(path)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=".%s." % p.stem, suffix=".part%s" % p.suffix, dir=str(p.parent))
-    except OSError as exc:
-        raise OutputError("cannot write in %s (%s): choose another --output-dir"
-                          % (p.parent, exc.strerror or exc)) from None
-    os.close(fd)
-    os.chmod(tmp, FILE_MODE)
-    return Path(tmp)
-
-
-@contextlib.contextmanager
-def atomic_path(path: PathLike) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; on success rename it onto ``path``, else delete it."""
-    tmp = temp_path_for(path)
-    try:
-        yield tmp
-        os.replace(str(tmp), str(path))
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
-
-
-def write_bytes_atomic(path: PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file and a rename."""
-    with atomic_path(path) as tmp:
-        with open(str(tmp), "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-    return Path(path)
 
 
 def write_npy(path: PathLike, array: np.ndarray) -> Path:

@@ -17,13 +17,13 @@ engine gets a sidecar JSON with those facts, never a custom header in the engine
 import hashlib
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from ..atomic import write_bytes_atomic
 from ..deps import require
 from ..errors import BackendUnavailableError, BudgetExceededError, InputError, UsageError
 
@@ -180,18 +180,6 @@ def _require_tensorrt():
     return trt
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=".%s." % path.name, suffix=".part", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, str(path))
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def build_engine(onnx_path: Union[str, Path], *, precision: str, workspace: int, trt: Any = None) -> bytes:
     """Parse ``onnx_path`` and build a serialized engine at ``precision`` with ``workspace`` bytes.
 
@@ -249,11 +237,11 @@ def load_or_build_engine(onnx_path: Union[str, Path], *, precision: str, workspa
         return engine, True
     t0 = time.perf_counter()
     blob = build_engine(onnx_path, precision=precision, workspace=workspace, trt=trt)
-    _write_atomic(engine, blob)
+    write_bytes_atomic(engine, blob)
     meta = {"onnx": str(onnx_path), "onnx_sha256": digest, "tensorrt": trt.__version__, "device": device,
             "precision": precision, "workspace_bytes": workspace, "build_s": round(time.perf_counter() - t0, 2),
             "key": key, "built_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    _write_atomic(sidecar, (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode())
+    write_bytes_atomic(sidecar, (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode())
     return engine, False
 
 

@@ -1,0 +1,61 @@
+"""Never a half-written file: write to a temporary file beside the target, then rename.
+
+The one implementation every writer in meter-edge uses (exports, sidecars, engines, depth maps,
+reports, checkpoints). Torch-free and dependency-free, Python 3.8.
+"""
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterator, Union
+
+from .errors import OutputError
+
+PathLike = Union[str, Path]
+
+# mkstemp makes 0600 files; outputs get the permissions a plain open() would give them.
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+FILE_MODE = 0o666 & ~_UMASK
+
+
+def temp_path_for(path: PathLike) -> Path:
+    """A new empty temporary file next to ``path`` that keeps its extension
+    (``.name.XXXX.part.png``: encoders such as cv2.imwrite and np.savez choose the format from
+    it). Raises OutputError when the folder cannot be written."""
+    p = Path(path)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".%s." % p.stem, suffix=".part%s" % p.suffix, dir=str(p.parent))
+    except OSError as exc:
+        raise OutputError("cannot write in %s (%s): choose another output folder"
+                          % (p.parent, exc.strerror or exc)) from None
+    os.close(fd)
+    os.chmod(tmp, FILE_MODE)
+    return Path(tmp)
+
+
+@contextlib.contextmanager
+def atomic_path(path: PathLike) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``; on success rename it onto ``path``, else delete it."""
+    tmp = temp_path_for(path)
+    try:
+        yield tmp
+        os.replace(str(tmp), str(path))
+    except BaseException:
+        if tmp.exists():
+            tmp.unlink()
+        raise
+
+
+def write_bytes_atomic(path: PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file and a rename."""
+    with atomic_path(path) as tmp:
+        with open(str(tmp), "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+    return Path(path)
+
+
+def write_text_atomic(path: PathLike, text: str) -> Path:
+    return write_bytes_atomic(path, text.encode("utf-8"))
