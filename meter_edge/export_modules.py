@@ -82,6 +82,68 @@ class FastTransformer(nn.Module):
         return self.ff(self.norm2(x)) + x
 
 
+class DepthToSpaceDCR(torch.autograd.Function):
+    """DepthToSpace in ONNX's "DCR" mode (block 2): input channel (ph*2 + pw)*C + c goes to
+    output channel c at offset (ph, pw). torch's pixel_shuffle is the "CRD" order; this one
+    exports as ONE DepthToSpace node (TorchScript exporter) instead of a 6-D Transpose."""
+
+    @staticmethod
+    def forward(ctx, x):
+        b, c4, h, w = x.shape
+        c = c4 // 4
+        return x.reshape(b, 2, 2, c, h, w).permute(0, 3, 4, 1, 5, 2).reshape(b, c, 2 * h, 2 * w)
+
+    @staticmethod
+    def symbolic(g, x):
+        return g.op("DepthToSpace", x, blocksize_i=2, mode_s="DCR")
+
+
+class TokenAttention(nn.Module):
+    """:class:`meter_edge.model.Attention` on tokens in (B, N, 4, dim) layout (the patch-offset
+    axis inside the token axis). q, k and v come from three Linears on row slices of to_qkv
+    (no Split/Squeeze), k is produced already transposed (B, 4, heads, hd, N), and the
+    1/sqrt(hd) scale is folded into the q weights."""
+
+    def __init__(self, attn):
+        super().__init__()
+        self.heads, self.head_dim = attn.heads, attn.head_dim
+        inner = attn.heads * attn.head_dim
+        w = attn.to_qkv.weight.detach()                                   # (3*inner, dim)
+        self.to_q = nn.Linear(w.shape[1], inner, bias=False)
+        self.to_k = nn.Linear(w.shape[1], inner, bias=False)
+        self.to_v = nn.Linear(w.shape[1], inner, bias=False)
+        self.to_q.weight.data.copy_(w[:inner] * attn.scale)
+        self.to_k.weight.data.copy_(w[inner:2 * inner])
+        self.to_v.weight.data.copy_(w[2 * inner:])
+        self.to_out = attn.to_out[0]
+
+    def forward(self, x, b: int):
+        p = 4                                                             # x: (B*N*4, dim)
+        n = x.shape[1] // p
+        hs, hd = self.heads, self.head_dim
+        q = self.to_q(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
+        k = self.to_k(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)  # (B, 4, heads, hd, N)
+        v = self.to_v(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
+        attn = torch.softmax(torch.matmul(q, k), dim=-1)                  # (B, 4, heads, N, N)
+        o = torch.matmul(attn, v).permute(0, 3, 1, 2, 4).reshape(b, n * p, hs * hd)  # (B, N*4, inner)
+        return self.to_out(o)
+
+
+class TokenTransformer(nn.Module):
+    """:class:`meter_edge.model.Transformer` on (B, N, 4, dim) tokens (LayerNorm and MLP act
+    per token, so only the attention needs the layout)."""
+
+    def __init__(self, t: Transformer):
+        super().__init__()
+        (attn_pre, ff_pre), = t.layers
+        self.norm1, self.attn = attn_pre.norm, TokenAttention(attn_pre.fn)
+        self.norm2, self.ff = ff_pre.norm, ff_pre.fn
+
+    def forward(self, x, b: int):                                     # (B*N*4, dim)
+        x = self.attn(self.norm1(x), b) + x
+        return self.ff(self.norm2(x)) + x
+
+
 class FastMETERBlock(nn.Module):
     """:class:`meter_edge.model.METERBlock` with cheaper unfold/fold.
 
@@ -93,6 +155,7 @@ class FastMETERBlock(nn.Module):
 
     def __init__(self, blk: METERBlock, attention: str = "reference"):
         super().__init__()
+        self.tokens = attention == "tokens"
         self.conv1 = blk.conv1
         self.conv4 = blk.conv4
         c2, bn2 = blk.conv2[0], blk.conv2[1]
@@ -107,7 +170,8 @@ class FastMETERBlock(nn.Module):
         self.unfold_conv.weight.data.copy_(wu)
         self.unfold_conv.bias.data.copy_(b2.repeat(4))
         self.dim = dim
-        self.transformer = FastTransformer(blk.transformer, attention)
+        self.transformer = TokenTransformer(blk.transformer) if self.tokens \
+            else FastTransformer(blk.transformer, attention)
         c3, bn3 = blk.conv3[0], blk.conv3[1]
         w3, b3 = fold_bn(c3.weight.detach()[:, :, 0, 0], None, bn3)    # (C, dim), (C,)
         self.fold_linear = nn.Linear(dim, w3.shape[0])
@@ -119,6 +183,12 @@ class FastMETERBlock(nn.Module):
         b, _, hh, ww = y.shape
         h, w = hh // 2, ww // 2
         t = torch.relu(self.unfold_conv(y))                           # (B, 4*dim, h, w)
+        if self.tokens:
+            t = t.reshape(b, 4 * self.dim, h * w).transpose(1, 2).reshape(b, h * w * 4, self.dim)  # (B, N*4, dim)
+            t = torch.relu(self.fold_linear(self.transformer(t, b)))  # (B*N*4, C)
+            c = t.shape[-1]
+            y = t.reshape(b, h * w, 4 * c).transpose(1, 2).reshape(b, 4 * c, h, w)  # channel p*C + c
+            return self.conv4(torch.cat([DepthToSpaceDCR.apply(y), x], dim=1))
         t = t.reshape(b, 4, self.dim, h * w).transpose(2, 3)          # (B, 4, N, dim)
         t = torch.relu(self.fold_linear(self.transformer(t)))         # (B, 4, N, C)
         c = t.shape[-1]
@@ -127,10 +197,10 @@ class FastMETERBlock(nn.Module):
         return self.conv4(torch.cat([y, x], dim=1))                   # (B, C, 2h, 2w)
 
 
-ATTENTION_FORMS = ("reference", "per_head")
+ATTENTION_FORMS = ("reference", "per_head", "tokens")
 
 
-def to_export_form(model: nn.Module, attention: str = "reference") -> nn.Module:
+def to_export_form(model: nn.Module, attention: str = "tokens") -> nn.Module:
     """A copy of ``model`` (METER, or :class:`NormalizedModel` around one) whose METER blocks are
     :class:`FastMETERBlock`. The input is not modified. Eval mode only (BN statistics are folded).
     Raises ValueError for an unknown ``attention`` form (see ATTENTION_FORMS)."""

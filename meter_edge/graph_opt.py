@@ -160,6 +160,9 @@ def remove_unused_initializers(model) -> int:
     return len(dead)
 
 
+# onnxruntime's NCHWc block on AVX-512 (channels are padded to it); see split_concat_convs.
+NCHWC_BLOCK = 16
+
 DEFAULT_PASSES = ("fold_conv_pairs", "split_concat_convs", "conv_transpose_output_padding")
 
 
@@ -167,7 +170,8 @@ def optimize_graph(model, passes: Sequence[str] = DEFAULT_PASSES):
     """Apply the rewrite passes in order and return the model (edited in place); shape info is
     re-inferred so that the result passes ``onnx.checker`` with full shape inference."""
     onnx = require("onnx", "optimizing ONNX graphs")
-    table = {"fold_conv_pairs": fold_conv_pairs, "split_concat_convs": split_concat_convs,
+    table = {"fold_conv_pairs": fold_conv_pairs,
+             "split_concat_convs": lambda m: split_concat_convs(m, channel_multiple=NCHWC_BLOCK),
              "conv_transpose_output_padding": rewrite_conv_transpose_output_padding}
     for name in passes:
         table[name](model)
@@ -307,9 +311,14 @@ def convert_to_fp16(model, keep_fp32: Iterable[str] = ("layernorm", "softmax")):
     return onnx.shape_inference.infer_shapes(model, strict_mode=True)
 
 
-def split_concat_convs(model) -> int:
+def split_concat_convs(model, channel_multiple: int = 1) -> int:
     """Conv(Concat(a, b, axis=1)) -> Conv(a, W[:, :ca]) + Conv(b, W[:, ca:]) (group-1 convs whose
-    concat feeds only them): no concatenated copy, and onnxruntime fuses the Add into the conv."""
+    concat feeds only them): no concatenated copy, and onnxruntime fuses the Add into the conv.
+
+    Only where every part has a multiple of ``channel_multiple`` channels (:func:`optimize_graph`
+    asks for 16): onnxruntime's NCHWc convs pad channels to 16 on AVX-512, so splitting 8 + 24
+    channels (METER-XXS's last decoder block) runs two padded convs, measured slower than the
+    Concat. Returns the number of convs split (model edited in place)."""
     onnx = require("onnx", "optimizing ONNX graphs")
     from onnx import numpy_helper
 
@@ -333,7 +342,7 @@ def split_concat_convs(model) -> int:
         if at.get("group", 1) != 1 or conv.input[1] not in inits:
             continue
         chans = [shapes.get(i, [0, 0])[1] if len(shapes.get(i, [])) > 1 else 0 for i in cat.input]
-        if not all(chans):
+        if not all(chans) or any(c % channel_multiple for c in chans):
             continue
         w = numpy_helper.to_array(inits[conv.input[1]])
         if sum(chans) != w.shape[1]:

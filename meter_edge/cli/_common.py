@@ -39,10 +39,19 @@ def command(app: typer.Typer, name: str = None, **kwargs: Any) -> Callable:
             except KeyboardInterrupt:
                 raise fail("interrupted", 130) from None
 
+        if "help" in kwargs and "short_help" not in kwargs:
+            kwargs["short_help"] = short_help(kwargs["help"])
         app.command(name, **kwargs)(wrapper)
         return fn
 
     return deco
+
+
+def short_help(text: str) -> str:
+    """The first sentence of a help text, on one line, for the command list of ``--help``."""
+    para = " ".join(text.strip().split("\n\n")[0].split())
+    end = para.find(". ")
+    return para if end < 0 else para[:end + 1]
 
 
 def print_json(obj: Any) -> None:

@@ -18,7 +18,7 @@ real images within --atol/--rtol (an element fails when it exceeds both). A fail
 exits 1 and writes nothing.
 
 Default weights: the official checkpoint for --variant/--dataset, when cached
-(`meter-edge weights fetch nyu-xxs`). Default output: export/meter_<variant>_<dataset>_<H>x<W>_<fp32|fp16>.onnx
+(`meter-edge weights fetch nyu-xxs`). Default output: export/meter_VARIANT_DATASET_HxW_PRECISION.onnx
 
 Examples:
 

@@ -21,7 +21,7 @@ frame's files in STEM_frames/. Without --output-dir a new folder depth-YYYYmmdd-
 here and printed.
 
 The model: --model FILE.onnx (exported by `meter-edge export`; its card says how to feed it),
-or --variant/--dataset, which uses $METER_EDGE_HOME/models/<dataset>-<variant>.onnx (or what
+or --variant/--dataset, which uses $METER_EDGE_HOME/models/DATASET-VARIANT.onnx (or what
 `meter-edge export` wrote to ./export/), exporting it into the cache first on a host with
 torch. An ONNX file without a card needs --input-size, --normalize and --unit.
 
@@ -60,7 +60,7 @@ def register(app: typer.Typer) -> None:
                                                     help="Official training set (default nyu); with a card-less "
                                                          "--model: its preprocessing defaults."),
         output_dir: Optional[Path] = typer.Option(None, "--output-dir", "-o",
-                                                  help="Output folder (created; default: new depth-<time>/ here)."),
+                                                  help="Output folder (created; default: a new depth-TIME/ here)."),
         camera: Optional[int] = typer.Option(None, "--camera", help="Camera device index, e.g. 0 for /dev/video0."),
         sample: bool = typer.Option(False, "--sample", help="Add the bundled sample image to the inputs."),
         max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1,

@@ -19,7 +19,7 @@ Examples:
 
 
 def register(app: typer.Typer) -> None:
-    sub = typer.Typer(help=HELP, no_args_is_help=True, add_completion=False)
+    sub = typer.Typer(help=HELP, short_help=c.short_help(HELP), no_args_is_help=True, add_completion=False)
     app.add_typer(sub, name="profiles")
 
     @c.command(sub, "list", help="List the bundled profiles.\n\nExample: meter-edge profiles list --json")

@@ -43,7 +43,7 @@ def register(app: typer.Typer) -> None:
         lr_step: int = typer.Option(20, "--lr-step", help="Multiply the lr by 0.1 every N epochs."),
         weights: Optional[str] = typer.Option(None, "--weights", "-w", help="Initial weights: path or official name."),
         output: Optional[Path] = typer.Option(None, "--output", "-o",
-                                              help="Best checkpoint (default meter_<variant>_<dataset>.pt)."),
+                                              help="Best checkpoint (default meter_VARIANT_DATASET.pt)."),
         resume: bool = typer.Option(False, "--resume", help="Continue from OUTPUT.resume."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Start over even if OUTPUT exists."),
         device: Device = typer.Option("cpu", "--device", help="cpu or cuda."),

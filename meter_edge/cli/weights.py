@@ -15,7 +15,7 @@ the files under their original names, e.g. for a firewalled site.
 
 
 def register(app: typer.Typer) -> None:
-    sub = typer.Typer(help=HELP, no_args_is_help=True, add_completion=False)
+    sub = typer.Typer(help=HELP, short_help=c.short_help(HELP), no_args_is_help=True, add_completion=False)
     app.add_typer(sub, name="weights")
 
     @c.command(sub, "list", help="List the official checkpoints and whether each is cached.\n\n"
