@@ -66,12 +66,14 @@ def runtime_home(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def nyu_xxs_onnx(runtime_home):
-    """nyu-xxs exported through the runtime's own cache path (`infer --variant xxs` on a host)."""
+def nyu_xxs_onnx(runtime_home, tmp_path_factory):
+    """nyu-xxs exported through the runtime's own cache path (`infer --variant xxs` on a host),
+    from an empty working folder so that a developer's ./export/ is not picked up."""
     from meter_edge.runtime.models import ensure_model
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("METER_EDGE_HOME", str(runtime_home))
+        mp.chdir(tmp_path_factory.mktemp("nyu_model_cwd"))
         return ensure_model("xxs", "nyu")
 
 

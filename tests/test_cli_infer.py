@@ -3,6 +3,7 @@ import json
 import os
 import shutil
 import subprocess
+import tempfile
 import sys
 from pathlib import Path
 
@@ -27,10 +28,12 @@ def infer(*args, env=None):
 
 
 def cli(*args, cwd=None, env=None, prefix=()):
-    """A real `python -m meter_edge infer ...` process, as a user types it."""
+    """A real `python -m meter_edge infer ...` process, as a user types it, by default in an
+    empty folder (so a developer's own ./export/ never changes what the test sees)."""
     full_env = dict(os.environ, **(env or {}))
     return subprocess.run([*prefix, sys.executable, "-m", "meter_edge", "infer", *[str(a) for a in args]],
-                          capture_output=True, text=True, cwd=str(cwd or REPO), env=full_env, timeout=120)
+                          capture_output=True, text=True, cwd=str(cwd or tempfile.mkdtemp(prefix="meter_cwd_")),
+                          env=full_env, timeout=120)
 
 
 def one_error_line(stderr: str) -> str:

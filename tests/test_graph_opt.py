@@ -86,13 +86,15 @@ def test_split_concat_convs_is_exact():
                 helper.make_node("Concat", ["a", "x"], ["c"], axis=1),
                 helper.make_node("Conv", ["c", "w", "b"], ["y"], pads=[1, 1, 1, 1])], inits, (1, 5, 9, 11))
     want = _run(m, X)
+    assert graph_opt.split_concat_convs(m, channel_multiple=16) == 0     # 5 channels: not NCHWc-aligned
+    assert [n.op_type for n in m.graph.node] == ["Conv", "Concat", "Conv"]
     assert graph_opt.split_concat_convs(m) == 1
     assert [n.op_type for n in m.graph.node] == ["Conv", "Conv", "Conv", "Add"]
     onnx.checker.check_model(m, full_check=True)
     np.testing.assert_allclose(_run(m, X), want, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("attention", ["reference", "per_head"])
+@pytest.mark.parametrize("attention", ["reference", "per_head", "tokens"])
 def test_export_form_equals_the_reference_model(attention):
     from meter_edge.export_modules import to_export_form
     from meter_edge.model import create_model
@@ -137,7 +139,8 @@ def test_opset13_graphs_use_only_ops_tensorrt_82_parses(exported, kind):
 def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported):
     opt, plain = exported["optimized"], exported["plain"]
     assert opt.ops["Conv"] < plain.ops["Conv"]                # 3x3 -> 1x1 pairs folded
-    assert "Concat" not in opt.ops and plain.ops["Concat"] == 6
+    # only the last decoder block's 8 + 24 channel Concat stays (split, both convs pad to 16 channels)
+    assert opt.ops.get("Concat", 0) == 1 and plain.ops["Concat"] == 6
     def perms(path):
         m = onnx.load(str(path))
         return [list(a.ints) for n in m.graph.node if n.op_type == "Transpose" for a in n.attribute if a.name == "perm"]

@@ -109,6 +109,11 @@ def register(app: typer.Typer) -> None:
             raise UsageError("--frames applies to a video or --camera input")
         if pointcloud and streams and not frames:
             raise UsageError("--pointcloud on a video or camera writes one PLY per frame: add --frames")
+        if plan.count == 1 and plan.images:
+            # One image: refuse a bad file before loading the model, so the error is the only line.
+            from ..runtime.io import read_image
+
+            read_image(plan.images[0])
         say = _Say(as_json)
         estimator = _load_estimator(model, c.enum_value(variant), c.enum_value(dataset), providers, threads,
                                     input_size, c.enum_value(normalize), c.enum_value(unit), depth_cap, say)

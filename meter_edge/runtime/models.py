@@ -6,6 +6,7 @@
 if torch is installed (a host), else says in one line how to export it elsewhere.
 """
 import importlib.util
+import os
 import sys
 from pathlib import Path
 from typing import Callable, List, Optional
@@ -38,7 +39,8 @@ def candidate_paths(variant: str, dataset: str) -> List[Path]:
 
 def find_cached_model(variant: str, dataset: str) -> Optional[Path]:
     """The cached export of ``variant`` on ``dataset``, or None."""
-    return next((p for p in candidate_paths(variant, dataset) if p.is_file()), None)
+    found = next((p for p in candidate_paths(variant, dataset) if p.is_file()), None)
+    return Path(os.path.abspath(str(found))) if found is not None else None  # absolute, links kept
 
 
 def _importable(name: str) -> bool:
