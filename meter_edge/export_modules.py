@@ -124,8 +124,14 @@ class TokenAttention(nn.Module):
         q = self.to_q(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
         k = self.to_k(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)  # (B, 4, heads, hd, N)
         v = self.to_v(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
-        attn = torch.softmax(torch.matmul(q, k), dim=-1)                  # (B, 4, heads, N, N)
-        o = torch.matmul(attn, v).permute(0, 3, 1, 2, 4).reshape(b, n * p, hs * hd)  # (B, N*4, inner)
+        import os
+        ch = int(os.environ.get("ME_CHUNKS", "1"))
+        if ch == 1:
+            o = torch.matmul(torch.softmax(torch.matmul(q, k), dim=-1), v)
+        else:
+            qs, ks, vs = (torch.chunk(t, ch, dim=1) for t in (q, k, v))
+            o = torch.cat([torch.matmul(torch.softmax(torch.matmul(a, bb), dim=-1), c) for a, bb, c in zip(qs, ks, vs)], dim=1)
+        o = o.permute(0, 3, 1, 2, 4).reshape(b, n * p, hs * hd)  # (B, N*4, inner)
         return self.to_out(o)
 
 

@@ -27,15 +27,7 @@ IMAGE = SHARED / "data" / "images" / "nyu_test" / "1_image.png"
 runner = CliRunner()
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Tiny models on a shared 2-core machine: one intra-op thread is as fast alone and does not
-    collapse when other processes load the cores (two spinning OpenMP threads can be 7x slower)."""
-    torch = pytest.importorskip("torch")
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _cfg(out, **kw):
