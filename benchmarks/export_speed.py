@@ -59,7 +59,8 @@ def main(argv=None) -> int:
         so.inter_op_num_threads = 1
         return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
-    # The per-head attention form (export_modules, attention="per_head"), for the record.
+    # The other attention forms of export_modules (same graph passes), for the record:
+    # "reference" was the default optimized export before the token-major form.
     import onnx
 
     from meter_edge.export_modules import to_export_form
@@ -68,10 +69,12 @@ def main(argv=None) -> int:
     from meter_edge.onnx_export import torch_export
 
     model = create_model(args.variant, weights=str(weights) if "weights" in kw else None)
-    per_head = tmp / "per_head.onnx"
-    torch_export(to_export_form(model, "per_head"), size, per_head)
-    onnx.save(optimize_graph(onnx.load(str(per_head))), str(per_head))
-    sessions = {"plain": session(plain.path), "optimized": session(fast.path), "per_head": session(per_head)}
+    sessions = {"plain": session(plain.path), "optimized": session(fast.path)}
+    for form in ("reference", "per_head"):
+        path = tmp / ("%s.onnx" % form)
+        torch_export(to_export_form(model, form), size, path)
+        onnx.save(optimize_graph(onnx.load(str(path))), str(path))
+        sessions["optimized_" + form] = session(path)
     x = np.random.default_rng(0).standard_normal((1, 3) + tuple(size), dtype=np.float32)
     for s in sessions.values():
         for _ in range(20):
@@ -92,14 +95,15 @@ def main(argv=None) -> int:
                 "p90_ms": round(float(q[2]), 3), "mean_ms": round(statistics.fmean(v), 3), "n": len(v)}
 
     res = {k: stats(v) for k, v in times.items()}
-    speedup = res["plain"]["median_ms"] / res["optimized"]["median_ms"]
-    speedup_ph = res["plain"]["median_ms"] / res["per_head"]["median_ms"]
+    speedups = {k: round(res["plain"]["median_ms"] / v["median_ms"], 3) for k, v in res.items()}
+    speedups_p10 = {k: round(res["plain"]["p10_ms"] / v["p10_ms"], 3) for k, v in res.items()}
     out = {
         "what": "METER-%s %dx%d, onnxruntime CPU provider, plain torch.onnx.export vs export_onnx(optimize=True)"
                 % (args.variant, size[0], size[1]),
         "weights": weights.name if "weights" in kw else "random init",
         "threads": args.threads, "rounds": args.rounds, "runs_per_round": args.runs,
-        "results": res, "speedup_median": round(speedup, 3), "speedup_median_per_head": round(speedup_ph, 3),
+        "results": res, "speedup_median": speedups["optimized"], "speedups_median": speedups,
+        "speedups_p10": speedups_p10,
         "load_average_1m_before": load_before,
         "ops_plain": plain.ops, "ops_optimized": fast.ops,
         "gate_max_abs_optimized": max(o.max_abs for o in fast.gate.outputs),

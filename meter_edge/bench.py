@@ -452,20 +452,18 @@ def model_facts(card, path: Optional[Path], variant: Optional[str], dataset: Opt
     import importlib.util
 
     if importlib.util.find_spec("torch") is not None:
-        from .macs import count_macs
-        from .model import count_trainable_params, create_model
+        from .info import model_info
 
-        net = create_model(variant)
-        rep = count_macs(net, size)
-        out.update(params=count_trainable_params(net), macs_g=round(rep.macs / 1e9, 4),
-                   macs_paper_g=round(rep.macs_paper / 1e9, 4), macs_source="counted (meter_edge.macs)")
+        info = model_info(variant, dataset or "nyu", size)
+        out.update(params=info["params"], macs_g=info["macs_g"], macs_paper_g=info["macs_paper_g"],
+                   macs_source="counted (meter_edge.macs)")
         return out
     from .variants import VARIANTS
 
     if variant in VARIANTS:
         out["params"] = VARIANTS[variant].params
     if dataset and _is_paper_size(dataset, size):
-        from .info import PAPER_MACS_G
+        from .paper import PAPER_MACS_G
 
         if variant in PAPER_MACS_G.get(dataset, {}):
             out.update(macs_paper_g=PAPER_MACS_G[dataset][variant], macs_source="paper table (torch not installed)")

@@ -94,6 +94,12 @@ class ModelCard:
         return UNITS[self.output_unit]
 
     @property
+    def export_filename(self) -> str:
+        """``meter_<variant>_<dataset>_<H>x<W>_<precision>.onnx``: the name `export` gives this model."""
+        h, w = self.input_size
+        return "meter_%s_%s_%dx%d_%s.onnx" % (self.variant, self.dataset, h, w, self.precision)
+
+    @property
     def depth_cap_units(self) -> float:
         return self.depth_cap_m / self.metres_per_unit
 

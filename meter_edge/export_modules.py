@@ -2,7 +2,7 @@
 
 ``meter_edge.model`` stays the reference (it matches the authors' checkpoints); this module
 builds, from a loaded METER, modules that compute the same function with a graph layout that
-needs no Transpose nodes around the transformer:
+needs fewer Transpose nodes around the transformer:
 
 * The 2x2 unfold + conv2 (1x1 conv, BN, ReLU) becomes ONE 2x2 stride-2 conv whose 4*dim output
   channels are the four patch offsets: (B, C, 2h, 2w) -> (B, 4*dim, h, w) == (B, 4, dim, N).
@@ -10,10 +10,14 @@ needs no Transpose nodes around the transformer:
   with an inner axis of 2 is its slowest Transpose.
 * conv3 (1x1 conv, BN, ReLU) runs as a Linear on the tokens (C < dim: fewer values to move),
   then (B, 4, N, C) -> (B, C, 4, N) and DepthToSpace (CRD) fold the patches back.
-* ``attention="per_head"`` also removes the head split/merge permutes (q, k, v from one
-  broadcast MatMul with per-head weights, the output projection summed over heads). Measured
-  on onnxruntime 1.32 CPU it is no faster than the reference attention (its broadcast MatMuls
-  cost what the permutes saved), so the default keeps the reference Attention module.
+* ``attention="tokens"`` (the default): the transformer runs on token-major (B, N*4, dim)
+  tokens reached by ONE 3-D Transpose of the unfold conv's output; LayerNorm stays fusable
+  (onnxruntime pushed the (B, 4, N, dim) form's Transpose into it and un-fused norm1), q, k, v
+  are three MatMuls (no Split/Squeeze, k comes out transposed), the scale is in the q weights,
+  and the fold is one 3-D Transpose + DepthToSpace in DCR mode. Fastest measured form.
+* ``attention="reference"`` (the previous default): (B, 4, N, dim) tokens with the reference
+  Attention; ``"per_head"``: q, k, v from one broadcast MatMul with per-head weights (no
+  head-split permutes; measured no faster, its broadcast MatMuls cost what the permutes saved).
 
 Measured alternatives that lost (benchmarks/export_speed.md): a fully channel-first
 transformer (W @ x MatMuls, LayerNorm over axis 2: no Gemm/LayerNorm fusion in onnxruntime)
@@ -99,10 +103,10 @@ class DepthToSpaceDCR(torch.autograd.Function):
 
 
 class TokenAttention(nn.Module):
-    """:class:`meter_edge.model.Attention` on tokens in (B, N, 4, dim) layout (the patch-offset
-    axis inside the token axis). q, k and v come from three Linears on row slices of to_qkv
-    (no Split/Squeeze), k is produced already transposed (B, 4, heads, hd, N), and the
-    1/sqrt(hd) scale is folded into the q weights."""
+    """:class:`meter_edge.model.Attention` on tokens in token-major layout: (B, N*4, dim), token
+    n*4 + p is patch offset p of position n. q, k and v come from three Linears on row slices
+    of to_qkv (no Split/Squeeze), k is produced already transposed (B, 4, heads, hd, N), and
+    the 1/sqrt(hd) scale is folded into the q weights."""
 
     def __init__(self, attn):
         super().__init__()
@@ -118,26 +122,21 @@ class TokenAttention(nn.Module):
         self.to_out = attn.to_out[0]
 
     def forward(self, x, b: int):
-        p = 4                                                             # x: (B*N*4, dim)
+        p = 4                                                             # x: (B, N*4, dim)
         n = x.shape[1] // p
         hs, hd = self.heads, self.head_dim
         q = self.to_q(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
         k = self.to_k(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)  # (B, 4, heads, hd, N)
         v = self.to_v(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
-        import os
-        ch = int(os.environ.get("ME_CHUNKS", "1"))
-        if ch == 1:
-            o = torch.matmul(torch.softmax(torch.matmul(q, k), dim=-1), v)
-        else:
-            qs, ks, vs = (torch.chunk(t, ch, dim=1) for t in (q, k, v))
-            o = torch.cat([torch.matmul(torch.softmax(torch.matmul(a, bb), dim=-1), c) for a, bb, c in zip(qs, ks, vs)], dim=1)
-        o = o.permute(0, 3, 1, 2, 4).reshape(b, n * p, hs * hd)  # (B, N*4, inner)
+        attn = torch.softmax(torch.matmul(q, k), dim=-1)                  # (B, 4, heads, N, N)
+        o = torch.matmul(attn, v).permute(0, 3, 1, 2, 4).reshape(b, n * p, hs * hd)  # (B, N*4, inner)
         return self.to_out(o)
 
 
 class TokenTransformer(nn.Module):
-    """:class:`meter_edge.model.Transformer` on (B, N, 4, dim) tokens (LayerNorm and MLP act
-    per token, so only the attention needs the layout)."""
+    """:class:`meter_edge.model.Transformer` on (B, N*4, dim) tokens (LayerNorm and MLP act per
+    token, so only the attention needs the layout). 3-D on purpose: the exported graph keeps
+    MatMul+Add (onnxruntime fuses them to Gemm; a 2-D form would export ONNX Gemm)."""
 
     def __init__(self, t: Transformer):
         super().__init__()
@@ -145,7 +144,7 @@ class TokenTransformer(nn.Module):
         self.norm1, self.attn = attn_pre.norm, TokenAttention(attn_pre.fn)
         self.norm2, self.ff = ff_pre.norm, ff_pre.fn
 
-    def forward(self, x, b: int):                                     # (B*N*4, dim)
+    def forward(self, x, b: int):                                     # (B, N*4, dim)
         x = self.attn(self.norm1(x), b) + x
         return self.ff(self.norm2(x)) + x
 
@@ -190,8 +189,11 @@ class FastMETERBlock(nn.Module):
         h, w = hh // 2, ww // 2
         t = torch.relu(self.unfold_conv(y))                           # (B, 4*dim, h, w)
         if self.tokens:
+            # ONE 3-D transpose (B, 4*dim, N) -> (B, N, 4*dim); the following Reshape stops
+            # onnxruntime's transpose optimizer from pushing it into LayerNorm (which then
+            # is no longer fused, measured), unlike the (B, 4, N, dim) layout.
             t = t.reshape(b, 4 * self.dim, h * w).transpose(1, 2).reshape(b, h * w * 4, self.dim)  # (B, N*4, dim)
-            t = torch.relu(self.fold_linear(self.transformer(t, b)))  # (B*N*4, C)
+            t = torch.relu(self.fold_linear(self.transformer(t, b)))  # (B, N*4, C)
             c = t.shape[-1]
             y = t.reshape(b, h * w, 4 * c).transpose(1, 2).reshape(b, 4 * c, h, w)  # channel p*C + c
             return self.conv4(torch.cat([DepthToSpaceDCR.apply(y), x], dim=1))
@@ -203,12 +205,14 @@ class FastMETERBlock(nn.Module):
         return self.conv4(torch.cat([y, x], dim=1))                   # (B, C, 2h, 2w)
 
 
+# "tokens" (TokenTransformer, the default) measured fastest; "reference" was the default before
+# (FastTransformer with the reference Attention), "per_head" the FastAttention form.
 ATTENTION_FORMS = ("reference", "per_head", "tokens")
 
 
 def to_export_form(model: nn.Module, attention: str = "tokens") -> nn.Module:
     """A copy of ``model`` (METER, or :class:`NormalizedModel` around one) whose METER blocks are
-    :class:`FastMETERBlock`. The input is not modified. Eval mode only (BN statistics are folded).
+    :class:`FastMETERBlock` (transformer in the ``attention`` form, see ATTENTION_FORMS). The input is not modified. Eval mode only (BN statistics are folded).
     Raises ValueError for an unknown ``attention`` form (see ATTENTION_FORMS)."""
     if attention not in ATTENTION_FORMS:
         raise ValueError("unknown attention form %r: choose one of %s" % (attention, ATTENTION_FORMS))

@@ -1,19 +1,13 @@
 """Model facts for `meter-edge info` (torch side: MACs need a forward pass)."""
-from typing import Optional
+from typing import Optional, Sequence, Union
 
 from .cards import get_dataset
+from .paper import PAPER_MACS_G, PAPER_PARAMS_M
 from .sizes import output_size, parse_input_size
 from .variants import get_variant
 
-# The paper's MAC column (Tables III/IV), for the side-by-side in `info`.
-PAPER_MACS_G = {
-    "nyu": {"s": 0.975, "xs": 0.579, "xxs": 0.186},
-    "kitti": {"s": 2.432, "xs": 1.444, "xxs": 0.464},
-}
-PAPER_PARAMS_M = {"s": 3.29, "xs": 1.45, "xxs": 0.71}
 
-
-def model_info(variant: str, dataset: str = "nyu", input_size: Optional[str] = None,
+def model_info(variant: str, dataset: str = "nyu", input_size: Optional[Union[str, Sequence[int]]] = None,
                layers: bool = False) -> dict:
     """Parameters, output size and MACs of ``variant`` at ``input_size`` (default: the dataset's)."""
     v = get_variant(variant)
@@ -27,7 +21,7 @@ def model_info(variant: str, dataset: str = "nyu", input_size: Optional[str] = N
 
     model = create_model(v.name)
     report = count_macs(model, size)
-    paper_macs = PAPER_MACS_G[d.name][v.name] if tuple(size) == tuple(d.input_size) else None
+    paper_macs = PAPER_MACS_G[d.name].get(v.name) if tuple(size) == tuple(d.input_size) else None
     out = {
         "variant": v.name,
         "dataset": d.name,
@@ -35,7 +29,7 @@ def model_info(variant: str, dataset: str = "nyu", input_size: Optional[str] = N
         "output_size": list(output_size(size)),
         "output_unit": d.output_unit,
         "params": count_trainable_params(model),
-        "paper_params_m": PAPER_PARAMS_M[v.name],
+        "paper_params_m": PAPER_PARAMS_M.get(v.name),
         "macs_paper_g": round(report.macs_paper / 1e9, 4),
         "macs_g": round(report.macs / 1e9, 4),
         "macs_conv_linear_g": round(sum(r.macs for r in report.layers if r.kind != "AttentionMatmul") / 1e9, 4),

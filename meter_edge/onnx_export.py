@@ -130,8 +130,7 @@ class ExportResult:
 
 def default_output_path(card: ModelCard, folder: Union[str, Path] = "export") -> Path:
     """``export/meter_<variant>_<dataset>_<H>x<W>_<precision>.onnx`` (relative to the cwd)."""
-    h, w = card.input_size
-    return Path(folder) / ("meter_%s_%s_%dx%d_%s.onnx" % (card.variant, card.dataset, h, w, card.precision))
+    return Path(folder) / card.export_filename
 
 
 def resolve_profile(profile: Any):

@@ -36,8 +36,12 @@ def nyu_onnx(tmp_path_factory):
 
 
 def test_paper_table_is_the_spec():
-    spec = json.loads((SHARED / "spec" / "paper_results.json").read_text())["accuracy"]
-    assert PAPER_ACCURACY == spec
+    results = json.loads((SHARED / "spec" / "paper_results.json").read_text())
+    assert PAPER_ACCURACY == results["accuracy"]
+    from meter_edge.paper import PAPER_MACS_G, PAPER_PARAMS_M
+
+    assert PAPER_MACS_G == results["macs_G_paper_convention"]
+    assert PAPER_PARAMS_M == results["trainable_params_M"]
     assert paper_accuracy("xxs", "nyu") == {"rmse_m": 0.580, "rel": 0.174, "delta1": 0.744}
     assert paper_accuracy("test", "nyu") is None
 

@@ -1,7 +1,7 @@
 import pytest
 
 from meter_edge import create_model
-from meter_edge.info import PAPER_MACS_G
+from meter_edge.paper import PAPER_MACS_G
 from meter_edge.macs import count_macs
 
 INPUT = {"nyu": (192, 256), "kitti": (192, 636)}

@@ -10,21 +10,27 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 RUNTIME = REPO / "meter_edge" / "runtime"
 RUNTIME_MODULES = sorted("meter_edge.runtime.%s" % p.stem for p in RUNTIME.glob("*.py") if p.stem != "__init__")
-# The CLI modules `infer`, `bench`, `eval` load on a device, plus what they pull in.
-DEVICE_CLI = ["meter_edge.cli", "meter_edge.cli._common", "meter_edge.cli.infer"]
-DEVICE_FILES = ([p for p in RUNTIME.glob("*.py")] + [REPO / "meter_edge" / "cli" / n for n in
-                ("__init__.py", "_common.py", "infer.py")] + [REPO / "meter_edge" / "data" / "make_sample.py"])
+# Torch-free library modules the device commands (infer, bench, eval, check --load-io) rely on.
+DEVICE_LIBRARY = ["errors", "variants", "cards", "sizes", "weights", "deps", "targets", "metrics", "datasets",
+                  "augment", "paper", "atomic", "bench", "evaluate", "gate"]
+# `meter-edge` imports every command module, so all of cli/ loads on a device.
+DEVICE_CLI = ["meter_edge.cli"] + sorted("meter_edge.cli.%s" % p.stem for p in (REPO / "meter_edge" / "cli").glob("*.py")
+                                         if p.stem != "__init__")
+# The whole package keeps to Python 3.8 syntax: the CLI imports every command module on a device.
+DEVICE_FILES = sorted((REPO / "meter_edge").rglob("*.py"))
 
 
 def test_importing_the_runtime_and_device_cli_loads_no_torch():
-    mods = ["meter_edge.runtime"] + RUNTIME_MODULES + DEVICE_CLI
+    mods = (["meter_edge", "meter_edge.runtime"] + RUNTIME_MODULES + ["meter_edge." + m for m in DEVICE_LIBRARY]
+            + DEVICE_CLI)
     code = ("import sys, importlib\n"
             "for m in %r:\n"
             "    importlib.import_module(m)\n"
             "from meter_edge.cli import app\n"
             "from typer.testing import CliRunner\n"
-            "r = CliRunner().invoke(app, ['infer', '--help'])\n"
-            "assert r.exit_code == 0, r.output\n"
+            "for cmd in (['infer'], ['bench'], ['eval'], ['check'], ['profiles', 'list'], ['weights', 'list']):\n"
+            "    r = CliRunner().invoke(app, cmd + ['--help'])\n"
+            "    assert r.exit_code == 0, r.output\n"
             "bad = sorted(k for k in sys.modules if k == 'torch' or k.startswith('torch.'))\n"
             "print('TORCH' if bad else 'CLEAN', bad[:3])\n" % (mods,))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(REPO), timeout=120)
@@ -33,26 +39,44 @@ def test_importing_the_runtime_and_device_cli_loads_no_torch():
 
 
 def _imports(path: Path):
+    """(module, line, at_module_level) for every import statement in ``path``."""
     tree = ast.parse(path.read_text(), str(path))
+    in_function = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            in_function.update(id(n) for n in ast.walk(node) if n is not node)
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             for a in node.names:
-                yield a.name, node.lineno
+                yield a.name, node.lineno, id(node) not in in_function
         elif isinstance(node, ast.ImportFrom):
-            yield ("." * node.level) + (node.module or ""), node.lineno
+            yield ("." * node.level) + (node.module or ""), node.lineno, id(node) not in in_function
 
 
-# Torch-side modules of the package; a runtime module must not import them, not even lazily.
-TORCH_SIDE = {"model", "checkpoints", "macs", "train", "export_modules", "graph_opt", "gate", "info"}
+# Torch-side modules of the package.
+TORCH_SIDE = {"model", "checkpoints", "macs", "train", "export_modules", "graph_opt", "info", "onnx_export", "loss"}
+# The only lazy (function-level) imports of the torch side from device modules, each on a host-only path.
+LAZY_ALLOWED = {
+    ("evaluate.py", "torch"),             # TorchPredictor: `eval --variant --weights` runs PyTorch
+    ("evaluate.py", ".model"),
+    ("models.py", "..onnx_export"),       # `infer --variant` on a host with torch exports the model first
+    ("bench.py", ".onnx_export"),         # `bench --variant` on a host exports the model first
+    ("bench.py", ".info"),                # MACs where torch is installed
+    ("bench.py", ".model"),               # `bench --backend torch`, in the measuring process only
+    ("gate.py", ".model"),                # `check`'s PyTorch side (not with --load-io on a device)
+    ("gate.py", ".onnx_export"),
+}
 
 
-@pytest.mark.parametrize("path", sorted(RUNTIME.glob("*.py")), ids=lambda p: p.name)
-def test_runtime_sources_never_import_torch(path):
-    for name, line in _imports(path):
+@pytest.mark.parametrize("path", sorted(RUNTIME.glob("*.py")) + [REPO / "meter_edge" / (m + ".py") for m in DEVICE_LIBRARY],
+                         ids=lambda p: p.name)
+def test_device_sources_never_import_torch(path):
+    for name, line, top_level in _imports(path):
         top = name.lstrip(".").split(".")[0]
-        assert top != "torch", "%s:%d imports %s" % (path.name, line, name)
-        if name.startswith(".."):
-            assert top not in TORCH_SIDE, "%s:%d imports the torch-side module %s" % (path.name, line, name)
+        heavy = top == "torch" or (name.startswith(".") and top in TORCH_SIDE)
+        if heavy:
+            assert not top_level and (path.name, name) in LAZY_ALLOWED, \
+                "%s:%d imports %s" % (path.name, line, name)
 
 
 def test_device_sources_are_python_38():

@@ -31,10 +31,9 @@ def models_dir() -> Path:
 def candidate_paths(variant: str, dataset: str) -> List[Path]:
     """Where an export of ``variant``/``dataset`` is looked for, in order (the cache first)."""
     from ..cards import official_card
-    from ..onnx_export import default_output_path  # torch-free at import (a test checks)
 
     name = model_name(variant, dataset)
-    return [models_dir() / ("%s.onnx" % name), default_output_path(official_card(get_variant(variant).name, dataset))]
+    return [models_dir() / ("%s.onnx" % name), Path("export") / official_card(get_variant(variant).name, dataset).export_filename]
 
 
 def find_cached_model(variant: str, dataset: str) -> Optional[Path]:
