@@ -10,11 +10,13 @@ needs fewer Transpose nodes around the transformer:
   with an inner axis of 2 is its slowest Transpose.
 * conv3 (1x1 conv, BN, ReLU) runs as a Linear on the tokens (C < dim: fewer values to move),
   then (B, 4, N, C) -> (B, C, 4, N) and DepthToSpace (CRD) fold the patches back.
-* ``attention="tokens"`` (the default): the transformer runs on token-major (B, N*4, dim)
-  tokens reached by ONE 3-D Transpose of the unfold conv's output; LayerNorm stays fusable
-  (onnxruntime pushed the (B, 4, N, dim) form's Transpose into it and un-fused norm1), q, k, v
-  are three MatMuls (no Split/Squeeze, k comes out transposed), the scale is in the q weights,
-  and the fold is one 3-D Transpose + DepthToSpace in DCR mode. Fastest measured form.
+* ``attention="tokens"`` (the default) replaces both bullets above: conv2 stays a 1x1 conv
+  (a quarter of the 2x2 conv's MACs) and the unfold to token-major (B, N*4, dim) tokens is two
+  cheap Transposes (a per-image 2-D one, then one moving whole 2*dim rows) instead of the
+  6-D one; the fold is the same two in reverse (no DepthToSpace). LayerNorm stays fusable
+  (onnxruntime pushed the (B, 4, N, dim) form's Transpose into norm1 and un-fused it), q, k, v
+  are three MatMuls (no Split/Squeeze, k comes out transposed), the scale is in the q weights.
+  Fastest measured form.
 * ``attention="reference"`` (the previous default): (B, 4, N, dim) tokens with the reference
   Attention; ``"per_head"``: q, k, v from one broadcast MatMul with per-head weights (no
   head-split permutes; measured no faster, its broadcast MatMuls cost what the permutes saved).
@@ -86,22 +88,6 @@ class FastTransformer(nn.Module):
         return self.ff(self.norm2(x)) + x
 
 
-class DepthToSpaceDCR(torch.autograd.Function):
-    """DepthToSpace in ONNX's "DCR" mode (block 2): input channel (ph*2 + pw)*C + c goes to
-    output channel c at offset (ph, pw). torch's pixel_shuffle is the "CRD" order; this one
-    exports as ONE DepthToSpace node (TorchScript exporter) instead of a 6-D Transpose."""
-
-    @staticmethod
-    def forward(ctx, x):
-        b, c4, h, w = x.shape
-        c = c4 // 4
-        return x.reshape(b, 2, 2, c, h, w).permute(0, 3, 4, 1, 5, 2).reshape(b, c, 2 * h, 2 * w)
-
-    @staticmethod
-    def symbolic(g, x):
-        return g.op("DepthToSpace", x, blocksize_i=2, mode_s="DCR")
-
-
 class TokenAttention(nn.Module):
     """:class:`meter_edge.model.Attention` on tokens in token-major layout: (B, N*4, dim), token
     n*4 + p is patch offset p of position n. q, k and v come from three Linears on row slices
@@ -150,7 +136,8 @@ class TokenTransformer(nn.Module):
 
 
 class FastMETERBlock(nn.Module):
-    """:class:`meter_edge.model.METERBlock` with cheaper unfold/fold.
+    """:class:`meter_edge.model.METERBlock` with cheaper unfold/fold (``attention="tokens"``:
+    see the module docstring; the other forms as follows).
 
     unfold + conv2 (1x1, BN, ReLU): one 2x2 stride-2 conv to 4*dim channels (offset p = ph*2+pw
     in channel block p), then a last-two-axes Transpose to (B, 4, N, dim).
@@ -166,14 +153,19 @@ class FastMETERBlock(nn.Module):
         c2, bn2 = blk.conv2[0], blk.conv2[1]
         w2, b2 = fold_bn(c2.weight.detach()[:, :, 0, 0], None, bn2)    # (dim, C), (dim,)
         dim, cin = w2.shape
-        wu = torch.zeros(4 * dim, cin, 2, 2)
-        for ph in range(2):
-            for pw in range(2):
-                p = ph * 2 + pw
-                wu[p * dim:(p + 1) * dim, :, ph, pw] = w2
-        self.unfold_conv = nn.Conv2d(cin, 4 * dim, 2, 2, bias=True)
-        self.unfold_conv.weight.data.copy_(wu)
-        self.unfold_conv.bias.data.copy_(b2.repeat(4))
+        if self.tokens:
+            self.unfold_1x1 = nn.Conv2d(cin, dim, 1, bias=True)             # conv2 with BN folded
+            self.unfold_1x1.weight.data.copy_(w2[:, :, None, None])
+            self.unfold_1x1.bias.data.copy_(b2)
+        else:
+            wu = torch.zeros(4 * dim, cin, 2, 2)
+            for ph in range(2):
+                for pw in range(2):
+                    p = ph * 2 + pw
+                    wu[p * dim:(p + 1) * dim, :, ph, pw] = w2
+            self.unfold_conv = nn.Conv2d(cin, 4 * dim, 2, 2, bias=True)
+            self.unfold_conv.weight.data.copy_(wu)
+            self.unfold_conv.bias.data.copy_(b2.repeat(4))
         self.dim = dim
         self.transformer = TokenTransformer(blk.transformer) if self.tokens \
             else FastTransformer(blk.transformer, attention)
@@ -187,16 +179,19 @@ class FastMETERBlock(nn.Module):
         y = self.conv1(x)                                             # (B, C, 2h, 2w)
         b, _, hh, ww = y.shape
         h, w = hh // 2, ww // 2
-        t = torch.relu(self.unfold_conv(y))                           # (B, 4*dim, h, w)
         if self.tokens:
-            # ONE 3-D transpose (B, 4*dim, N) -> (B, N, 4*dim); the following Reshape stops
-            # onnxruntime's transpose optimizer from pushing it into LayerNorm (which then
-            # is no longer fused, measured), unlike the (B, 4, N, dim) layout.
-            t = t.reshape(b, 4 * self.dim, h * w).transpose(1, 2).reshape(b, h * w * 4, self.dim)  # (B, N*4, dim)
+            # Token-major unfold with two cheap Transposes instead of the 6-D one: (B, dim, 2h*2w)
+            # -> (B, 2h*2w, dim) is a plain 2-D transpose per image, and (h, ph, w, pw*dim) ->
+            # (h, w, ph, pw*dim) moves whole 2*dim rows. Token n*4 + p = position n, offset p.
+            d = self.dim
+            t = torch.relu(self.unfold_1x1(y)).reshape(b, d, hh * ww).transpose(1, 2)  # (B, 2h*2w, dim)
+            t = t.reshape(b, h, 2, w, 2 * d).transpose(2, 3).reshape(b, h * w * 4, d)  # (B, N*4, dim)
             t = torch.relu(self.fold_linear(self.transformer(t, b)))  # (B, N*4, C)
             c = t.shape[-1]
-            y = t.reshape(b, h * w, 4 * c).transpose(1, 2).reshape(b, 4 * c, h, w)  # channel p*C + c
-            return self.conv4(torch.cat([DepthToSpaceDCR.apply(y), x], dim=1))
+            t = t.reshape(b, h, w, 2, 2 * c).transpose(2, 3).reshape(b, hh * ww, c)  # (B, 2h*2w, C)
+            y = t.transpose(1, 2).reshape(b, c, hh, ww)               # (B, C, 2h, 2w)
+            return self.conv4(torch.cat([y, x], dim=1))
+        t = torch.relu(self.unfold_conv(y))                           # (B, 4*dim, h, w)
         t = t.reshape(b, 4, self.dim, h * w).transpose(2, 3)          # (B, 4, N, dim)
         t = torch.relu(self.fold_linear(self.transformer(t)))         # (B, 4, N, C)
         c = t.shape[-1]
@@ -212,8 +207,8 @@ ATTENTION_FORMS = ("reference", "per_head", "tokens")
 
 def to_export_form(model: nn.Module, attention: str = "tokens") -> nn.Module:
     """A copy of ``model`` (METER, or :class:`NormalizedModel` around one) whose METER blocks are
-    :class:`FastMETERBlock` (transformer in the ``attention`` form, see ATTENTION_FORMS). The input is not modified. Eval mode only (BN statistics are folded).
-    Raises ValueError for an unknown ``attention`` form (see ATTENTION_FORMS)."""
+    :class:`FastMETERBlock` (transformer in the ``attention`` form, see ATTENTION_FORMS). The
+    input is not modified. Eval mode only (BN statistics are folded). Raises ValueError for an unknown ``attention`` form (see ATTENTION_FORMS)."""
     if attention not in ATTENTION_FORMS:
         raise ValueError("unknown attention form %r: choose one of %s" % (attention, ATTENTION_FORMS))
     import copy

@@ -148,7 +148,10 @@ def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported)
     unfold, fold = [0, 3, 5, 2, 4, 1], [0, 5, 3, 1, 4, 2]       # meter_edge.model.unfold_patches / fold_patches
     assert perms(plain.path).count(unfold) == 3 and perms(plain.path).count(fold) == 3
     assert unfold not in perms(opt.path) and fold not in perms(opt.path)
-    assert opt.ops["DepthToSpace"] == 3
+    # token-major unfold/fold (export_modules "tokens"): two cheap Transposes each way, no
+    # DepthToSpace, and no 6-D permutation at all
+    assert "DepthToSpace" not in opt.ops
+    assert all(len(p) <= 5 for p in perms(opt.path))
 
 
 def _precision_of(model, op_type):
