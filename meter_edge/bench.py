@@ -531,15 +531,23 @@ def _run_child(spec: Dict[str, Any], timeout_s: Optional[float]) -> Dict[str, An
 # The measuring process (python -m meter_edge.bench, spec as JSON on stdin).
 
 
-def read_peak_rss_mb() -> float:
-    """This process's peak resident set (VmHWM) in MB; ru_maxrss where /proc is absent."""
+def _proc_field_mb(path: str, key: str) -> Optional[float]:
+    """A ``key:  N kB`` line of a /proc file, in MB; None where the file or line is absent."""
     try:
-        with open("/proc/self/status") as f:
+        with open(path) as f:
             for line in f:
-                if line.startswith("VmHWM:"):
+                if line.startswith(key + ":"):
                     return int(line.split()[1]) / 1024.0
     except OSError:
         pass
+    return None
+
+
+def read_peak_rss_mb() -> float:
+    """This process's peak resident set (VmHWM) in MB; ru_maxrss where /proc is absent."""
+    peak = _proc_field_mb("/proc/self/status", "VmHWM")
+    if peak is not None:
+        return peak
     import resource
 
     kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -548,14 +556,7 @@ def read_peak_rss_mb() -> float:
 
 def read_nvmap_mb() -> Optional[float]:
     """NvMapMemUsed of /proc/meminfo (GPU allocations on a Jetson, jetson.md [76]) or None."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("NvMapMemUsed:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return None
+    return _proc_field_mb("/proc/meminfo", "NvMapMemUsed")
 
 
 class _TorchRunner:

@@ -30,6 +30,7 @@ import numpy as np
 from .atomic import atomic_path
 from .cards import ModelCard
 from .errors import InputError, MeterEdgeError, UsageError
+from .metrics import compute_errors
 
 
 @dataclass(frozen=True)
@@ -128,11 +129,10 @@ def depth_agreement(pred: np.ndarray, ref: np.ndarray, card: ModelCard) -> Dict[
     """REL, RMSE (metres) and delta1 of ``pred`` against ``ref`` (raw outputs in the card's unit),
     both clamped to the card's [min_depth, cap] as the runtime does."""
     m = card.metres_per_unit
-    p = np.clip(np.asarray(pred, np.float64) * m, card.min_depth_m, card.depth_cap_m).ravel()
-    g = np.clip(np.asarray(ref, np.float64) * m, card.min_depth_m, card.depth_cap_m).ravel()
-    ratio = np.maximum(p / g, g / p)
-    return {"rel": float(np.mean(np.abs(p - g) / g)), "rmse_m": float(np.sqrt(np.mean((p - g) ** 2))),
-            "delta1": float(np.mean(ratio < 1.25))}
+    p = np.clip(np.asarray(pred, np.float64) * m, card.min_depth_m, card.depth_cap_m)
+    g = np.clip(np.asarray(ref, np.float64) * m, card.min_depth_m, card.depth_cap_m)
+    errors = compute_errors(p, g)
+    return {k: errors[k] for k in ("rel", "rmse_m", "delta1")}
 
 
 @dataclass
@@ -196,16 +196,6 @@ def bundled_images() -> List[Path]:
     return sorted(p for p in folder.glob("*") if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
 
 
-def read_image_rgb(path: Union[str, Path]) -> np.ndarray:
-    """An image file as (H, W, 3) uint8 RGB; raise InputError if it cannot be read."""
-    from .runtime.preprocess import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError("cannot read image %s: give a PNG or JPEG file" % path)
-    return np.ascontiguousarray(img[:, :, ::-1])
-
-
 def make_gate_inputs(card: ModelCard, *, seeds: Sequence[int] = (0, 1),
                      images: Sequence[Union[str, Path]] = (), batch: int = 1,
                      use_bundled: bool = True) -> List[GateCase]:
@@ -216,6 +206,7 @@ def make_gate_inputs(card: ModelCard, *, seeds: Sequence[int] = (0, 1),
     U[0, 1) for "imagenet". Images go through the runtime's own preprocess. ``batch`` > 1
     (dynamic-batch graphs) stacks the first image/random input with others.
     """
+    from .runtime.io import read_image
     from .runtime.preprocess import IMAGENET_MEAN, IMAGENET_STD, preprocess
 
     h, w = card.input_size
@@ -232,7 +223,7 @@ def make_gate_inputs(card: ModelCard, *, seeds: Sequence[int] = (0, 1),
         cases.append(("random seed=%d" % s, np.ascontiguousarray(x, dtype=np.float32), False))
     paths = list(images) + (bundled_images() if use_bundled and not images else [])
     for p in paths:
-        x = preprocess(read_image_rgb(p), card)
+        x = preprocess(read_image(p), card)
         if batch > 1:
             x = np.concatenate([x] * batch, axis=0)
         cases.append((Path(p).name, x, True))

@@ -117,9 +117,9 @@ def test_fp16_export_keeps_io_float32_and_reports_depth_metrics(tmp_path):
     assert len(halves) > 30
     # the runtime loads it unchanged and answers in metres
     from meter_edge.runtime.estimator import DepthEstimator
-    from meter_edge.gate import read_image_rgb
+    from meter_edge.runtime.io import read_image
 
-    res = DepthEstimator(r.path, providers=["cpu"]).predict(read_image_rgb(NYU_IMAGE))
+    res = DepthEstimator(r.path, providers=["cpu"]).predict(read_image(NYU_IMAGE))
     assert res.depth_m.shape == (480, 640) and 0.3 < float(np.median(res.depth_m)) < 6.0
 
 
@@ -134,7 +134,7 @@ def test_dynamic_batch_graph_runs_batches_and_gates_at_batch_2(tmp_path):
 
 
 def test_baked_normalization_takes_unit_rgb_and_matches_the_runtime(tmp_path):
-    from meter_edge.gate import read_image_rgb
+    from meter_edge.runtime.io import read_image
     from meter_edge.runtime.estimator import DepthEstimator
 
     kw = dict(weights=str(NYU_XXS), input_size=(64, 64))
@@ -142,7 +142,7 @@ def test_baked_normalization_takes_unit_rgb_and_matches_the_runtime(tmp_path):
     baked = export_onnx("xxs", bake_normalization=True, output=tmp_path / "b.onnx", gate_images=[NYU_IMAGE],
                         gate_seeds=(0,), **kw)
     assert baked.card.normalization_in_graph and baked.gate.passed
-    img = read_image_rgb(NYU_IMAGE)
+    img = read_image(NYU_IMAGE)
     a = DepthEstimator(plain.path, providers=["cpu"]).predict(img).raw
     b = DepthEstimator(baked.path, providers=["cpu"]).predict(img).raw
     # the runtime's standardize runs in float64 statistics, the graph's in float32

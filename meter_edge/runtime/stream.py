@@ -37,6 +37,8 @@ def stream_threads() -> int:
     from .backends import default_threads
 
     return max(1, default_threads() - 1)
+
+
 _END = object()
 
 # A source yields (key, image) pairs; an image that could not be read is yielded as

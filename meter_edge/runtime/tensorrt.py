@@ -25,6 +25,7 @@ import numpy as np
 
 from ..atomic import write_bytes_atomic
 from ..deps import require
+from ..weights import sha256_file
 from ..errors import BackendUnavailableError, BudgetExceededError, InputError, UsageError
 
 MIB = 1 << 20
@@ -94,14 +95,6 @@ def engine_paths(cache_dir: Union[str, Path], onnx_path: Union[str, Path], key: 
     stem = Path(onnx_path).stem
     engine = Path(cache_dir) / ("%s-%s.engine" % (stem, key))
     return engine, engine.with_name(engine.name + ".json")
-
-
-def sha256_file(path: Union[str, Path]) -> str:
-    h = hashlib.sha256()
-    with open(str(path), "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def device_name() -> str:
