@@ -46,3 +46,24 @@ def test_human_output_and_version():
     r = _run("info", "--variant", "xxs")
     assert r.returncode == 0 and "713,464" in r.stdout and "0.186 G" in r.stdout
     assert _run("--version").stdout.startswith("meter-edge ")
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["infer", "--sample", "--variant", "xl"], "'xl' is not one of 'xxs', 'xs', 's'"),
+    (["bench", "--bogus"], "No such option: --bogus"),
+])
+def test_usage_errors_of_the_console_script_are_one_line(args, msg):
+    r = _run(*args)
+    assert r.returncode == 2
+    assert r.stderr.startswith("error: ") and r.stderr.count("\n") == 1 and msg in r.stderr
+
+
+def test_host_command_on_a_runtime_only_install_says_what_to_install(tmp_path):
+    code = ("import sys; sys.modules['torch'] = None; sys.argv = ['meter-edge'] + sys.argv[1:]\n"
+            "from meter_edge.cli import main; main()")
+    r = subprocess.run([sys.executable, "-c", code, "train", "--data", str(tmp_path), "--format", "folder",
+                        "--variant", "xxs"], capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip() == ("error: `meter-edge train` needs torch, which is not installed: pip install "
+                                "torch==2.13.0 (the CPU build; see README), then pip install 'meter-edge[torch]'")
+    assert _run().returncode == 0 and "Usage: meter-edge" in _run().stdout

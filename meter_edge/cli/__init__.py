@@ -4,6 +4,7 @@ Each command lives in its own module with a ``register(app)`` function; modules 
 commands (infer, bench, eval, check on ONNX) import no torch at module level.
 """
 import importlib
+import sys
 
 import typer
 
@@ -39,5 +40,26 @@ for _name in COMMAND_MODULES:
     importlib.import_module("%s.%s" % (__name__, _name)).register(app)
 
 
+def _is_a(exc: BaseException, name: str) -> bool:
+    # Typer vendors click in some releases and uses click itself in others: match by class name.
+    return any(cls.__name__ == name for cls in type(exc).__mro__)
+
+
 def main() -> None:
-    app()
+    """The console script: usage errors (unknown option, bad choice, ...) become one line too."""
+    try:
+        rv = app(standalone_mode=False, prog_name="meter-edge")
+    except Exception as exc:
+        if _is_a(exc, "NoArgsIsHelpError"):
+            exc.show()  # `meter-edge` alone: the help text
+            sys.exit(0)
+        if _is_a(exc, "ClickException"):
+            ctx = getattr(exc, "ctx", None)
+            hint = " (see `%s --help`)" % ctx.command_path if ctx is not None else ""
+            sys.stderr.write("error: %s%s\n" % (exc.format_message(), hint))
+            sys.exit(exc.exit_code)
+        if _is_a(exc, "Abort"):
+            sys.stderr.write("error: aborted\n")
+            sys.exit(1)
+        raise
+    sys.exit(rv if isinstance(rv, int) else 0)

@@ -12,6 +12,7 @@ from typing import Any, Callable
 import typer
 
 from ..cards import DATASET_NAMES
+from ..deps import INSTALL_HINTS
 from ..errors import MeterEdgeError
 from ..variants import VARIANT_NAMES
 
@@ -38,6 +39,12 @@ def command(app: typer.Typer, name: str = None, **kwargs: Any) -> Callable:
                 raise fail(str(exc), exc.exit_code) from None
             except KeyboardInterrupt:
                 raise fail("interrupted", 130) from None
+            except ImportError as exc:  # a host-side module on a runtime-only install
+                top = (exc.name or "").split(".")[0]
+                if top not in INSTALL_HINTS:
+                    raise
+                raise fail("`meter-edge %s` needs %s, which is not installed: %s"
+                           % (name or fn.__name__, top, INSTALL_HINTS[top])) from None
 
         if "help" in kwargs and "short_help" not in kwargs:
             kwargs["short_help"] = short_help(kwargs["help"])
