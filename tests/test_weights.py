@@ -1,4 +1,5 @@
 import json
+import os
 import subprocess
 import sys
 
@@ -93,7 +94,7 @@ def test_create_model_resolves_official_names_through_the_cache(meter_home, weig
 
 
 def test_cli_fetch_list_verify_in_a_subprocess(meter_home, weights_mirror, tmp_path):
-    env = {"METER_EDGE_HOME": str(meter_home), "METER_EDGE_WEIGHTS_URL": weights_mirror, "PATH": "/usr/bin:/bin"}
+    env = dict(os.environ, METER_EDGE_HOME=str(meter_home), METER_EDGE_WEIGHTS_URL=weights_mirror)
     run = lambda *a: subprocess.run([sys.executable, "-m", "meter_edge", *a], capture_output=True, text=True, env=env)
     r = run("weights", "fetch", "nyu-xxs", "--json")
     assert r.returncode == 0, r.stderr
