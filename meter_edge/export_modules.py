@@ -88,11 +88,28 @@ class FastTransformer(nn.Module):
         return self.ff(self.norm2(x)) + x
 
 
+# Attention scores larger than this (bytes per image) are computed in chunks of (offset, head)
+# sequences, so that the chunk's scores stay in a core's L2 cache between the QK^T MatMul, the
+# Softmax and the attn @ V MatMul (measured: 4 chunks of METER-XXS's 192-token block 1 saved
+# about 3 % of the whole graph on a 2 MiB-L2 core; benchmarks/export_speed.md).
+ATTENTION_CHUNK_BYTES = 1 << 20
+
+
+def attention_chunks(sequences: int, tokens: int, limit: int = ATTENTION_CHUNK_BYTES) -> int:
+    """The fewest chunks (a divisor of ``sequences``) whose float32 (tokens x tokens) scores
+    each fit in ``limit`` bytes, or ``sequences`` when even one sequence does not."""
+    for c in range(1, sequences + 1):
+        if sequences % c == 0 and sequences // c * tokens * tokens * 4 <= limit:
+            return c
+    return sequences
+
+
 class TokenAttention(nn.Module):
-    """:class:`meter_edge.model.Attention` on tokens in token-major layout: (B, N*4, dim), token
-    n*4 + p is patch offset p of position n. q, k and v come from three Linears on row slices
-    of to_qkv (no Split/Squeeze), k is produced already transposed (B, 4, heads, hd, N), and
-    the 1/sqrt(hd) scale is folded into the q weights."""
+    """:class:`meter_edge.model.Attention` on 2-D token-major tokens (B*N*4, dim): row
+    (b*N + n)*4 + p is patch offset p of position n of image b. q, k and v come from three
+    Linears on row slices of to_qkv (no Split/Squeeze), k is produced already transposed
+    (B, 4, heads, hd, N), the 1/sqrt(hd) scale is folded into the q weights, and large score
+    tensors are computed in :func:`attention_chunks` chunks."""
 
     def __init__(self, attn):
         super().__init__()
@@ -108,21 +125,29 @@ class TokenAttention(nn.Module):
         self.to_out = attn.to_out[0]
 
     def forward(self, x, b: int):
-        p = 4                                                             # x: (B, N*4, dim)
-        n = x.shape[1] // p
+        p = 4                                                             # x: (B*N*4, dim)
+        n = x.shape[0] // (b * p)
         hs, hd = self.heads, self.head_dim
+        # 5-D permutes: measured 3x faster in onnxruntime than the same data movement written
+        # as a 4-D (B, N, 4*heads, hd) -> (B, 4*heads, N, hd) permute.
         q = self.to_q(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
         k = self.to_k(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)  # (B, 4, heads, hd, N)
         v = self.to_v(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
-        attn = torch.softmax(torch.matmul(q, k), dim=-1)                  # (B, 4, heads, N, N)
-        o = torch.matmul(attn, v).permute(0, 3, 1, 2, 4).reshape(b, n * p, hs * hd)  # (B, N*4, inner)
-        return self.to_out(o)
+        c = attention_chunks(p, n, ATTENTION_CHUNK_BYTES // hs)          # chunks of patch offsets
+        if c == 1:
+            o = torch.matmul(torch.softmax(torch.matmul(q, k), dim=-1), v)
+        else:
+            parts = [torch.matmul(torch.softmax(torch.matmul(qc, kc), dim=-1), vc)
+                     for qc, kc, vc in zip(q.split(p // c, 1), k.split(p // c, 1), v.split(p // c, 1))]
+            o = torch.cat(parts, dim=1)                                   # (B, 4, heads, N, hd)
+        return self.to_out(o.permute(0, 3, 1, 2, 4).reshape(b * n * p, hs * hd))
 
 
 class TokenTransformer(nn.Module):
-    """:class:`meter_edge.model.Transformer` on (B, N*4, dim) tokens (LayerNorm and MLP act per
-    token, so only the attention needs the layout). 3-D on purpose: the exported graph keeps
-    MatMul+Add (onnxruntime fuses them to Gemm; a 2-D form would export ONNX Gemm)."""
+    """:class:`meter_edge.model.Transformer` on 2-D (B*N*4, dim) tokens (LayerNorm and MLP act
+    per token, so only the attention needs the layout). 2-D on purpose: the Linears export as
+    ONNX Gemm, which onnxruntime fuses with the MLP's ReLU (a 3-D MatMul + Add gets reshapes
+    around its Gemm and keeps the ReLU separate)."""
 
     def __init__(self, t: Transformer):
         super().__init__()
@@ -130,7 +155,7 @@ class TokenTransformer(nn.Module):
         self.norm1, self.attn = attn_pre.norm, TokenAttention(attn_pre.fn)
         self.norm2, self.ff = ff_pre.norm, ff_pre.fn
 
-    def forward(self, x, b: int):                                     # (B, N*4, dim)
+    def forward(self, x, b: int):                                     # (B*N*4, dim)
         x = self.attn(self.norm1(x), b) + x
         return self.ff(self.norm2(x)) + x
 
@@ -180,17 +205,18 @@ class FastMETERBlock(nn.Module):
         b, _, hh, ww = y.shape
         h, w = hh // 2, ww // 2
         if self.tokens:
-            # Token-major unfold with two cheap Transposes instead of the 6-D one: (B, dim, 2h*2w)
-            # -> (B, 2h*2w, dim) is a plain 2-D transpose per image, and (h, ph, w, pw*dim) ->
-            # (h, w, ph, pw*dim) moves whole 2*dim rows. Token n*4 + p = position n, offset p.
+            # Token-major unfold with two cheap Transposes instead of the 6-D one: the NCHW ->
+            # NHWC permute is the one onnxruntime folds into its NCHWc ReorderOutput, and
+            # (h, ph, w, pw*dim) -> (h, w, ph, pw*dim) moves whole 2*dim rows. Row
+            # (b*N + n)*4 + p = image b, position n, offset p. The fold is the same in reverse
+            # (its NHWC -> NCHW permute folds into ReorderInput).
             d = self.dim
-            t = torch.relu(self.unfold_1x1(y)).reshape(b, d, hh * ww).transpose(1, 2)  # (B, 2h*2w, dim)
-            t = t.reshape(b, h, 2, w, 2 * d).transpose(2, 3).reshape(b, h * w * 4, d)  # (B, N*4, dim)
-            t = torch.relu(self.fold_linear(self.transformer(t, b)))  # (B, N*4, C)
+            t = torch.relu(self.unfold_1x1(y)).permute(0, 2, 3, 1)          # (B, 2h, 2w, dim)
+            t = t.reshape(b, h, 2, w, 2 * d).transpose(2, 3).reshape(b * h * w * 4, d)
+            t = torch.relu(self.fold_linear(self.transformer(t, b)))      # (B*N*4, C)
             c = t.shape[-1]
-            t = t.reshape(b, h, w, 2, 2 * c).transpose(2, 3).reshape(b, hh * ww, c)  # (B, 2h*2w, C)
-            y = t.transpose(1, 2).reshape(b, c, hh, ww)               # (B, C, 2h, 2w)
-            return self.conv4(torch.cat([y, x], dim=1))
+            t = t.reshape(b, h, w, 2, 2 * c).transpose(2, 3).reshape(b, hh, ww, c)
+            return self.conv4(torch.cat([t.permute(0, 3, 1, 2), x], dim=1))
         t = torch.relu(self.unfold_conv(y))                           # (B, 4*dim, h, w)
         t = t.reshape(b, 4, self.dim, h * w).transpose(2, 3)          # (B, 4, N, dim)
         t = torch.relu(self.fold_linear(self.transformer(t)))         # (B, 4, N, C)
@@ -200,15 +226,123 @@ class FastMETERBlock(nn.Module):
         return self.conv4(torch.cat([y, x], dim=1))                   # (B, C, 2h, 2w)
 
 
+# ---------------------------------------------------------------------------------------------
+# Decoder tail in phase layout
+# ---------------------------------------------------------------------------------------------
+# A full-resolution map u (B, C, 2h, 2w) in *phase layout* is (B, C*4, h, w) with channel
+# c*4 + a*2 + b holding u[:, c, 2i + a, 2j + b] (DepthToSpace CRD / torch pixel_shuffle order).
+# METER's last up block (8 output channels at H/4) and its 8 -> 1 output conv are the worst
+# shapes for onnxruntime's NCHWc convs (channels padded to 16); in phase layout they become convs
+# with 32 / 4 channels at a quarter of the pixels, and the ConvTranspose, its crop and the Concat
+# disappear. Each weight below is an exact re-indexing of the original weights (zeros elsewhere).
+
+# ConvTranspose2d(k=3, s=2, p=1, output_padding=1): u[2i + a] = sum over (phase a, input offset
+# i + da) of W[tap]; this maps (a, da) to the kernel tap (a missing pair contributes nothing).
+_CONVT_TAP = {(0, 0): 1, (1, 0): 2, (1, 1): 0}
+
+
+def subpixel_convt_weight(wt: torch.Tensor) -> torch.Tensor:
+    """ConvTranspose2d(cin, cout, 3, 2, 1, output_padding=1) weight (cin, cout, 3, 3) -> the 2x2
+    conv weight (cout*4, cin, 2, 2) that computes its output in phase layout, reading input
+    offsets (0, +1): pads (0, 0, 1, 1)."""
+    cin, cout = wt.shape[:2]
+    k = wt.new_zeros(cout, 2, 2, cin, 2, 2)
+    for (a, da), th in _CONVT_TAP.items():
+        for (b, db), tw in _CONVT_TAP.items():
+            k[:, a, b, :, da, db] = wt[:, :, th, tw].t()
+    return k.reshape(cout * 4, cin, 2, 2)
+
+
+def phase_conv3x3_weight(w: torch.Tensor) -> torch.Tensor:
+    """A full-resolution 3x3 conv (stride 1, pad 1) weight (cout, cin, 3, 3) -> the same conv
+    from and to phase layout: a 3x3 conv (cout*4, cin*4, 3, 3), pad 1."""
+    cout, cin = w.shape[:2]
+    k = w.new_zeros(cout, 2, 2, cin, 2, 2, 3, 3)
+    for a in range(2):
+        for dh in (-1, 0, 1):
+            ah, oh = (a + dh) % 2, (a + dh) // 2
+            for b in range(2):
+                for dw in (-1, 0, 1):
+                    bw, ow = (b + dw) % 2, (b + dw) // 2
+                    k[:, a, b, :, ah, bw, oh + 1, ow + 1] += w[:, :, dh + 1, dw + 1]
+    return k.reshape(cout * 4, cin * 4, 3, 3)
+
+
+def phase_stride2_weight(w: torch.Tensor) -> torch.Tensor:
+    """A full-resolution 3x3 conv (stride 1, pad 1) weight (cout, cin, 3, 3) -> a 4x4 stride-2
+    conv (pad 1) weight (cout*4, cin, 4, 4) from the full-resolution input straight to the
+    output's phase layout (phase (a, b) reads input rows 2i + a - 1 .. 2i + a + 1)."""
+    cout, cin = w.shape[:2]
+    k = w.new_zeros(cout, 2, 2, cin, 4, 4)
+    for a in range(2):
+        for b in range(2):
+            k[:, a, b, :, a:a + 3, b:b + 3] = w
+    return k.reshape(cout * 4, cin, 4, 4)
+
+
+def _folded_separable(sep) -> torch.Tensor:
+    """SeparableConv (3x3 conv then 1x1 conv, no biases) as one 3x3 weight."""
+    w1, w2 = sep.depthwise.weight.detach(), sep.pointwise.weight.detach()[:, :, 0, 0]
+    return torch.einsum("om,mikl->oikl", w2, w1)
+
+
+class PhaseTail(nn.Module):
+    """``decoder.ups_block_3`` + ``decoder.conv2d_out`` in phase layout (exact):
+
+    u = ConvTranspose(d) in phase layout (2x2 conv on d), z = ReLU(conv3x3(u) + conv3x3(skip))
+    with the skip half as a 4x4 stride-2 conv straight from the full-resolution skip, depth =
+    conv3x3(z) with 4 phase outputs, then DepthToSpace. The official zero padding of a skip
+    smaller than the ConvTranspose output (top/left first) is applied as an explicit pad."""
+
+    def __init__(self, up, out_conv: nn.Conv2d):
+        super().__init__()
+        wt = up.conv2d_transpose.weight.detach()                        # (cin, cout, 3, 3)
+        cin, cout = wt.shape[:2]
+        wf = _folded_separable(up.end_up_layer[0])                       # (cout, cout + skip, 3, 3)
+        self.up = nn.Conv2d(cin, cout * 4, 2, bias=False)
+        self.up.weight.data.copy_(subpixel_convt_weight(wt))
+        self.mix_up = nn.Conv2d(cout * 4, cout * 4, 3, padding=1, bias=False)
+        self.mix_up.weight.data.copy_(phase_conv3x3_weight(wf[:, :cout]))
+        self.mix_skip = nn.Conv2d(wf.shape[1] - cout, cout * 4, 4, stride=2, padding=1, bias=False)
+        self.mix_skip.weight.data.copy_(phase_stride2_weight(wf[:, cout:]))
+        wo = out_conv.weight.detach()                                    # (1, cout, 3, 3)
+        self.out = nn.Conv2d(cout * 4, wo.shape[0] * 4, 3, padding=1, bias=False)
+        self.out.weight.data.copy_(phase_conv3x3_weight(wo))
+
+    def forward(self, d, skip):
+        h, w = d.shape[-2:]
+        dh, dw = 2 * h - skip.shape[-2], 2 * w - skip.shape[-1]
+        if dh or dw:                                                     # as UpBlock.forward
+            skip = F.pad(skip, (min(dw, 1), dw - min(dw, 1), min(dh, 1), dh - min(dh, 1)))
+        u = self.up(F.pad(d, (0, 1, 0, 1)))                              # (B, cout*4, h, w)
+        z = torch.relu(self.mix_up(u) + self.mix_skip(skip))
+        return F.pixel_shuffle(self.out(z), 2)                           # (B, 1, 2h, 2w)
+
+
+class FastDecoder(nn.Module):
+    """:class:`meter_edge.model.Decoder` with :class:`PhaseTail` for its last up block and output
+    conv (the first two up blocks have 32 / 16 output channels and stay as they are)."""
+
+    def __init__(self, dec):
+        super().__init__()
+        self.conv2d_in, self.ups_block_1, self.ups_block_2 = dec.conv2d_in, dec.ups_block_1, dec.ups_block_2
+        self.tail = PhaseTail(dec.ups_block_3, dec.conv2d_out)
+
+    def forward(self, t, y1, y2, y3):
+        d = self.ups_block_2(self.ups_block_1(self.conv2d_in(t), y3), y2)
+        return self.tail(d, y1)
+
+
 # "tokens" (TokenTransformer, the default) measured fastest; "reference" was the default before
 # (FastTransformer with the reference Attention), "per_head" the FastAttention form.
 ATTENTION_FORMS = ("reference", "per_head", "tokens")
 
 
-def to_export_form(model: nn.Module, attention: str = "tokens") -> nn.Module:
+def to_export_form(model: nn.Module, attention: str = "tokens", phase_tail: bool = True) -> nn.Module:
     """A copy of ``model`` (METER, or :class:`NormalizedModel` around one) whose METER blocks are
-    :class:`FastMETERBlock` (transformer in the ``attention`` form, see ATTENTION_FORMS). The
-    input is not modified. Eval mode only (BN statistics are folded). Raises ValueError for an unknown ``attention`` form (see ATTENTION_FORMS)."""
+    :class:`FastMETERBlock` (transformer in the ``attention`` form, see ATTENTION_FORMS) and,
+    with ``phase_tail``, whose decoder is :class:`FastDecoder`. The input is not modified. Eval
+    mode only (BN statistics are folded). Raises ValueError for an unknown ``attention`` form."""
     if attention not in ATTENTION_FORMS:
         raise ValueError("unknown attention form %r: choose one of %s" % (attention, ATTENTION_FORMS))
     import copy
@@ -219,6 +353,8 @@ def to_export_form(model: nn.Module, attention: str = "tokens") -> nn.Module:
         raise TypeError("to_export_form needs a METER model, got %s" % type(meter).__name__)
     with torch.no_grad():
         meter.encoder.mvit = nn.ModuleList([FastMETERBlock(b, attention) for b in meter.encoder.mvit])
+        if phase_tail:
+            meter.decoder = FastDecoder(meter.decoder)
     return m
 
 

@@ -22,7 +22,7 @@ from .deps import require
 # Ops the exported graph may contain at opset 13, all parsed by TensorRT 8.2's ONNX parser
 # (onnx-tensorrt 8.2-GA docs/operators.md). A test walks every exported graph against it.
 TRT82_ALLOWED_OPS = frozenset({
-    "Add", "Cast", "Concat", "Constant", "Conv", "ConvTranspose", "Div", "Gather", "MatMul", "Mul", "Pad",
+    "Add", "Cast", "Concat", "Constant", "Conv", "ConvTranspose", "Div", "Gather", "Gemm", "MatMul", "Mul", "Pad",
     "Pow", "ReduceMean", "Relu", "Reshape", "Shape", "Slice", "Softmax", "Split", "Sqrt", "Squeeze", "Sub",
     "Transpose", "Unsqueeze", "Max", "Clip", "Identity", "DepthToSpace", "ReduceSum",
 })
@@ -113,42 +113,118 @@ def fold_conv_pairs(model) -> int:
 
 
 def rewrite_conv_transpose_output_padding(model) -> int:
-    """Replace each ConvTranspose with symmetric pads p and output_padding op by a padding-free
-    ConvTranspose plus a Slice that keeps rows/cols [p, full - p + op). Returns the count."""
+    """Replace each ConvTranspose with pads (begin, end) and output_padding op (end >= op) by one
+    with pads (begin, end - op) and no output_padding: the same output (ONNX's output size is
+    (in - 1) * stride + kernel - begin - end + op), without the attribute some execution
+    providers mishandle. TensorRT's parser maps the pads to the deconvolution's pre/post padding
+    (onnx-tensorrt's ConvTranspose importer). Returns the count (model edited in place)."""
     onnx = require("onnx", "optimizing ONNX graphs")
-    from onnx import numpy_helper
 
-    g = model.graph
     count = 0
-    for node in list(g.node):
+    for node in model.graph.node:
         if node.op_type != "ConvTranspose":
             continue
         at = _attrs(node)
-        op = list(at.get("output_padding", [0, 0]))
+        op = list(at.get("output_padding", []))
         if not any(op) or "output_shape" in at or at.get("auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET"):
             continue
-        pads = list(at.get("pads", [0] * 2 * len(op)))
         nd = len(op)
+        pads = list(at.get("pads", [0] * 2 * nd))
         begin, end = pads[:nd], pads[nd:]
         if any(e - o < 0 for e, o in zip(end, op)):
             continue
-        full = node.output[0] + "__full"
-        keep = {k: v for k, v in at.items() if k not in ("pads", "output_padding")}
-        ct = onnx.helper.make_node("ConvTranspose", list(node.input), [full], name=(node.name or full) + "/nopad", **keep)
-        # Slice [begin, -(end - op)) along the spatial axes; an end of 0 crop means "to the end".
-        starts = np.array(begin, np.int64)
-        ends = np.array([-(e - o) if e - o > 0 else np.iinfo(np.int64).max for e, o in zip(end, op)], np.int64)
-        axes = np.arange(2, 2 + nd, dtype=np.int64)
-        base = node.output[0]
-        names = [base + "__starts", base + "__ends", base + "__axes"]
-        g.initializer.extend([numpy_helper.from_array(a, n) for a, n in zip((starts, ends, axes), names)])
-        sl = onnx.helper.make_node("Slice", [full] + names, [node.output[0]], name=(node.name or base) + "/crop")
-        idx = list(g.node).index(node)
-        g.node.remove(node)
-        g.node.insert(idx, sl)
-        g.node.insert(idx, ct)
+        for a in [a for a in node.attribute if a.name in ("pads", "output_padding")]:
+            node.attribute.remove(a)
+        node.attribute.append(onnx.helper.make_attribute("pads", begin + [e - o for e, o in zip(end, op)]))
         count += 1
     return count
+
+
+def _constant_value(graph, name: str, opsets, max_nodes: int = 32):
+    """The value of tensor ``name`` if it is an initializer or computed from constants only (a
+    short chain such as the exporter's Pad amounts), evaluated with onnx's reference
+    evaluator; None otherwise."""
+    onnx = require("onnx", "optimizing ONNX graphs")
+    from onnx import numpy_helper
+    from onnx.reference import ReferenceEvaluator
+
+    inits = _initializers(graph)
+    producer = {o: n for n in graph.node for o in n.output}
+    nodes, todo, seen = [], [name], set()
+    while todo:
+        t = todo.pop()
+        if t in seen or t in inits or not t:
+            continue
+        seen.add(t)
+        n = producer.get(t)
+        if n is None or len(nodes) >= max_nodes:
+            return None                                   # a graph input, or too long a chain
+        nodes.append(n)
+        todo.extend(n.input)
+    if not nodes:
+        return numpy_helper.to_array(inits[name]) if name in inits else None
+    order = [n for n in graph.node if n in nodes]         # graph order is topological
+    used = {i for n in order for i in n.input if i in inits}
+    g = onnx.helper.make_graph(order, "const", [], [onnx.helper.make_value_info(name, onnx.TypeProto())],
+                               [inits[i] for i in used])
+    m = onnx.helper.make_model(g, opset_imports=list(opsets))
+    return np.asarray(ReferenceEvaluator(m).run(None, {})[0])
+
+
+def fuse_pad_into_conv(model) -> int:
+    """Pad(constant 0, spatial axes only, amounts >= 0) feeding only a Conv -> the Conv's own
+    (possibly asymmetric) pads. Exact. Returns the count (model edited in place)."""
+    onnx = require("onnx", "optimizing ONNX graphs")
+
+    g = model.graph
+    cons = _consumers(g)
+    count = 0
+    for pad in list(g.node):
+        if pad.op_type != "Pad" or len(pad.input) < 2 or pad.output[0] in _graph_outputs(g):
+            continue
+        if _attrs(pad).get("mode", b"constant") not in (b"constant", "constant"):
+            continue
+        users = cons.get(pad.output[0], [])
+        if len(users) != 1 or users[0].op_type != "Conv":
+            continue
+        conv = users[0]
+        ca = _attrs(conv)
+        if ca.get("auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET"):
+            continue
+        amounts = _constant_value(g, pad.input[1], model.opset_import)
+        value = (_constant_value(g, pad.input[2], model.opset_import)
+                 if len(pad.input) > 2 and pad.input[2] else np.zeros(1))
+        if amounts is None or value is None or np.any(value != 0):
+            continue
+        amounts = [int(v) for v in amounts.reshape(-1)]
+        nd = len(amounts) // 2
+        sp = nd - 2
+        if sp < 1 or min(amounts) < 0 or any(amounts[i] for i in (0, 1, nd, nd + 1)):
+            continue                                       # pads on batch/channels, or a crop
+        cp = list(ca.get("pads", [0] * 2 * sp))
+        new = [cp[i] + amounts[2 + i] for i in range(sp)] + [cp[sp + i] + amounts[nd + 2 + i] for i in range(sp)]
+        for a in [a for a in conv.attribute if a.name == "pads"]:
+            conv.attribute.remove(a)
+        conv.attribute.append(onnx.helper.make_attribute("pads", new))
+        conv.input[0] = pad.input[0]
+        g.node.remove(pad)
+        count += 1
+    _remove_dead_nodes(g)
+    remove_unused_initializers(model)
+    return count
+
+
+def _remove_dead_nodes(graph) -> int:
+    """Drop nodes none of whose outputs is used (the constant chains a fused Pad leaves)."""
+    removed = 0
+    while True:
+        used = {i for n in graph.node for i in n.input} | _graph_outputs(graph)
+        dead = [n for n in graph.node if not any(o in used for o in n.output)]
+        if not dead:
+            return removed
+        for n in dead:
+            graph.node.remove(n)
+        removed += len(dead)
 
 
 def remove_unused_initializers(model) -> int:
@@ -163,7 +239,8 @@ def remove_unused_initializers(model) -> int:
 # onnxruntime's NCHWc block on AVX-512 (channels are padded to it); see split_concat_convs.
 NCHWC_BLOCK = 16
 
-DEFAULT_PASSES = ("fold_conv_pairs", "split_concat_convs", "conv_transpose_output_padding")
+DEFAULT_PASSES = ("fold_conv_pairs", "split_concat_convs", "conv_transpose_output_padding",
+                  "fuse_pad_into_conv")
 
 
 def optimize_graph(model, passes: Sequence[str] = DEFAULT_PASSES):
@@ -172,7 +249,8 @@ def optimize_graph(model, passes: Sequence[str] = DEFAULT_PASSES):
     onnx = require("onnx", "optimizing ONNX graphs")
     table = {"fold_conv_pairs": fold_conv_pairs,
              "split_concat_convs": lambda m: split_concat_convs(m, channel_multiple=NCHWC_BLOCK),
-             "conv_transpose_output_padding": rewrite_conv_transpose_output_padding}
+             "conv_transpose_output_padding": rewrite_conv_transpose_output_padding,
+             "fuse_pad_into_conv": fuse_pad_into_conv}
     for name in passes:
         table[name](model)
     del model.graph.value_info[:]

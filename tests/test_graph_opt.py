@@ -64,20 +64,58 @@ def test_fold_conv_pairs_leaves_pairs_with_activation_or_fanout():
     assert graph_opt.fold_conv_pairs(fan) == 0
 
 
-def test_conv_transpose_output_padding_becomes_slice_exactly():
+def test_conv_transpose_output_padding_becomes_asymmetric_pads_exactly():
     w = RNG.standard_normal((4, 3, 3, 3))
     m = _model([helper.make_node("ConvTranspose", ["x", "w"], ["y"], strides=[2, 2], pads=[1, 1, 1, 1],
                                  output_padding=[1, 1])], {"w": w}, (1, 3, 18, 22))
     want = _run(m, X)
     assert want.shape == (1, 3, 18, 22)
     assert graph_opt.rewrite_conv_transpose_output_padding(m) == 1
-    ops = [n.op_type for n in m.graph.node]
-    assert ops == ["ConvTranspose", "Slice"]
-    attrs = {a.name for a in m.graph.node[0].attribute}
-    assert "output_padding" not in attrs and "pads" not in attrs
+    assert [n.op_type for n in m.graph.node] == ["ConvTranspose"]
+    attrs = {a.name: helper.get_attribute_value(a) for a in m.graph.node[0].attribute}
+    assert "output_padding" not in attrs and attrs["pads"] == [1, 1, 0, 0]
     m = onnx.shape_inference.infer_shapes(m, strict_mode=True)
     onnx.checker.check_model(m, full_check=True)
     np.testing.assert_allclose(_run(m, X), want, rtol=1e-6, atol=1e-6)
+    # end pads below output_padding cannot become (negative) pads: left alone
+    m = _model([helper.make_node("ConvTranspose", ["x", "w"], ["y"], strides=[2, 2], output_padding=[1, 1])],
+               {"w": w}, (1, 3, 20, 24))
+    assert graph_opt.rewrite_conv_transpose_output_padding(m) == 0
+
+
+def _pad_conv_model(pads_nodes, pads_name, value=None, mode="constant"):
+    inits = {"w": RNG.standard_normal((5, 4, 2, 2))}
+    pad_inputs = ["x", pads_name] + (["v"] if value is not None else [])
+    if value is not None:
+        inits["v"] = np.array(value)
+    nodes = pads_nodes + [helper.make_node("Pad", pad_inputs, ["p"], mode=mode),
+                          helper.make_node("Conv", ["p", "w"], ["y"], pads=[1, 0, 0, 0])]
+    return _model(nodes, inits, (1, 5, 10, 11))
+
+
+def test_fuse_pad_into_conv_is_exact_also_through_a_constant_chain():
+    amounts = np.array([0, 0, 0, 0, 0, 0, 1, 1], np.int64)       # bottom/right by 1, as PhaseTail pads
+    chain = [helper.make_node("Constant", [], ["c"], value=numpy_helper.from_array(amounts.astype(np.float32))),
+             helper.make_node("Cast", ["c"], ["pads"], to=TensorProto.INT64)]
+    for m in (_pad_conv_model(chain, "pads"), _pad_conv_model(chain, "pads", value=0.0)):
+        want = _run(m, X)
+        assert graph_opt.fuse_pad_into_conv(m) == 1
+        assert [n.op_type for n in m.graph.node] == ["Conv"]     # the constant chain is gone too
+        attrs = {a.name: helper.get_attribute_value(a) for a in m.graph.node[0].attribute}
+        assert attrs["pads"] == [1, 0, 1, 1]
+        onnx.checker.check_model(onnx.shape_inference.infer_shapes(m, strict_mode=True), full_check=True)
+        np.testing.assert_allclose(_run(m, X), want, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("case", ["nonzero_value", "reflect", "channel_pad"])
+def test_fuse_pad_into_conv_leaves_pads_a_conv_cannot_express(case):
+    amounts = np.array([0, 0, 0, 0, 0, 0, 1, 1], np.int64)
+    kw = {"nonzero_value": dict(value=1.0), "reflect": dict(mode="reflect"), "channel_pad": {}}[case]
+    if case == "channel_pad":
+        amounts = np.array([0, 1, 0, 0, 0, 0, 1, 1], np.int64)
+    m = _pad_conv_model([helper.make_node("Constant", [], ["pads"], value=numpy_helper.from_array(amounts))], "pads", **kw)
+    assert graph_opt.fuse_pad_into_conv(m) == 0
+    assert "Pad" in [n.op_type for n in m.graph.node]
 
 
 def test_split_concat_convs_is_exact():
@@ -101,14 +139,49 @@ def test_export_form_equals_the_reference_model(attention):
 
     model = create_model("xxs", weights=str(NYU_XXS))
     fast = to_export_form(model, attention)
-    x = torch.randn(2, 3, 64, 128, generator=torch.Generator().manual_seed(0))
-    with torch.no_grad():
-        want, got = model(x), fast(x)
-    assert got.shape == want.shape == (2, 1, 16, 32)
-    torch.testing.assert_close(got, want, atol=2e-3, rtol=1e-5)
+    # 64x128: the official layout; 64x60: the last up block's skip is one column short and gets
+    # the official zero padding (inside PhaseTail)
+    for (h, w), out in (((64, 128), (2, 1, 16, 32)), ((64, 60), (2, 1, 16, 16))):
+        x = torch.randn(2, 3, h, w, generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            want, got = model(x), fast(x)
+        assert got.shape == want.shape == out
+        torch.testing.assert_close(got, want, atol=2e-3, rtol=1e-5)
     assert model.encoder.mvit[0].__class__.__name__ == "METERBlock"    # the reference is untouched
+    assert model.decoder.__class__.__name__ == "Decoder"
     with pytest.raises(ValueError, match="unknown attention form"):
         to_export_form(model, "flash")
+
+
+def test_phase_layout_weights_are_exact_reindexings():
+    import torch.nn.functional as F
+
+    from meter_edge.export_modules import phase_conv3x3_weight, phase_stride2_weight, subpixel_convt_weight
+
+    g = torch.Generator().manual_seed(0)
+    d = torch.randn(2, 5, 6, 7, generator=g, dtype=torch.float64)
+    wt = torch.randn(5, 3, 3, 3, generator=g, dtype=torch.float64)
+    u = F.conv_transpose2d(d, wt, stride=2, padding=1, output_padding=1)          # (2, 3, 12, 14)
+    got = F.conv2d(F.pad(d, (0, 1, 0, 1)), subpixel_convt_weight(wt))
+    torch.testing.assert_close(F.pixel_shuffle(got, 2), u)
+    w = torch.randn(4, 3, 3, 3, generator=g, dtype=torch.float64)
+    full = F.conv2d(u, w, padding=1)                                              # (2, 4, 12, 14)
+    torch.testing.assert_close(F.conv2d(F.pixel_unshuffle(u, 2), phase_conv3x3_weight(w), padding=1),
+                               F.pixel_unshuffle(full, 2))
+    torch.testing.assert_close(F.conv2d(u, phase_stride2_weight(w), stride=2, padding=1),
+                               F.pixel_unshuffle(full, 2))
+
+
+def test_attention_chunks_keep_each_chunk_under_the_limit():
+    from meter_edge.export_modules import ATTENTION_CHUNK_BYTES, attention_chunks
+
+    assert attention_chunks(4, 48, ATTENTION_CHUNK_BYTES // 4) == 1     # XXS block 2 at 192x256
+    assert attention_chunks(4, 192, ATTENTION_CHUNK_BYTES // 4) == 4    # XXS block 1: 4 x 590 KB scores
+    assert attention_chunks(16, 192, 4 * 192 * 192 * 4) == 4
+    assert attention_chunks(4, 2000, 1024) == 4                         # never more chunks than sequences
+    for s, n in ((4, 100), (16, 300), (8, 64)):
+        c = attention_chunks(s, n, 1 << 20)
+        assert s % c == 0 and (s // c * n * n * 4 <= 1 << 20 or c == s)
 
 
 @pytest.fixture(scope="module")
@@ -139,8 +212,14 @@ def test_opset13_graphs_use_only_ops_tensorrt_82_parses(exported, kind):
 def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported):
     opt, plain = exported["optimized"], exported["plain"]
     assert opt.ops["Conv"] < plain.ops["Conv"]                # 3x3 -> 1x1 pairs folded
-    # only the last decoder block's 8 + 24 channel Concat stays (split, both convs pad to 16 channels)
-    assert opt.ops.get("Concat", 0) == 1 and plain.ops["Concat"] == 6
+    # every Concat -> Conv is split (NCHWc-aligned) or gone (the last up block runs in phase
+    # layout): no Concat at 64x64, where no attention is chunked
+    assert opt.ops.get("Concat", 0) == 0 and plain.ops["Concat"] == 6
+    # the phase-layout tail: its ConvTranspose, crop and Pad are gone, one DepthToSpace at the end
+    assert plain.ops["ConvTranspose"] == 3 and opt.ops["ConvTranspose"] == 2
+    assert opt.ops["DepthToSpace"] == 1 and "Pad" not in opt.ops and "Slice" not in opt.ops
+    m = onnx.load(str(opt.path))
+    assert m.graph.node[-1].op_type == "DepthToSpace" and m.graph.node[-1].output[0] == "depth"
     def perms(path):
         m = onnx.load(str(path))
         return [list(a.ints) for n in m.graph.node if n.op_type == "Transpose" for a in n.attribute if a.name == "perm"]
@@ -148,10 +227,17 @@ def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported)
     unfold, fold = [0, 3, 5, 2, 4, 1], [0, 5, 3, 1, 4, 2]       # meter_edge.model.unfold_patches / fold_patches
     assert perms(plain.path).count(unfold) == 3 and perms(plain.path).count(fold) == 3
     assert unfold not in perms(opt.path) and fold not in perms(opt.path)
-    # token-major unfold/fold (export_modules "tokens"): two cheap Transposes each way, no
-    # DepthToSpace, and no 6-D permutation at all
-    assert "DepthToSpace" not in opt.ops
+    # token-major unfold/fold (export_modules "tokens"): NCHW <-> NHWC permutes (folded into
+    # onnxruntime's NCHWc reorders) and one row-moving Transpose each way; nothing 6-D
+    assert perms(opt.path).count([0, 2, 3, 1]) == 3 and perms(opt.path).count([0, 3, 1, 2]) == 3
     assert all(len(p) <= 5 for p in perms(opt.path))
+    assert opt.ops["Gemm"] == 12                              # 2-D token Linears (MLP, to_out, conv3)
+
+
+def test_large_attention_is_chunked_in_the_export(tmp_path):
+    r = export_onnx("xxs", output=tmp_path / "c.onnx", weights=str(NYU_XXS), input_size=(192, 256), gate=False)
+    # block 1 (192 tokens per offset): 4 chunks; blocks 2 and 3 fit the cache in one piece
+    assert r.ops["Softmax"] == 4 + 1 + 1 and r.ops["Concat"] == 1
 
 
 def _precision_of(model, op_type):
