@@ -1,13 +1,18 @@
 """Plain `torch.onnx.export` vs meter-edge's optimized export, under onnxruntime's CPU provider.
 
-Both graphs come from the same model (METER-XXS, the official NYU checkpoint from
-../shared/weights, 192x256) and are timed in one process, alternating one batch of runs of
-each, on the same inputs, after a warm-up; we report the median and percentiles of per-run
-times and the speed-up of medians. Usage:
+All graphs come from the same model (METER-XXS, the official NYU checkpoint from
+../shared/weights, 192x256) and are timed in one process on the same input, alternating: each
+round runs every session ``--runs`` times, in an order reversed every other round. Each graph
+gets ``--sessions`` sessions (the same file loaded again): on this shared host two sessions of
+one file differ by up to 2 % (memory placement), so a single session per graph can tip a
+comparison either way. Reported per graph: percentiles of all runs, and the speed-up as the
+median over rounds of (plain's best run in the round / this graph's best run in the round),
+which cancels load drifting across the run. Usage:
 
-    python benchmarks/export_speed.py [--rounds 30] [--runs 10] [--threads 1] [--variant xxs]
+    python benchmarks/export_speed.py [--rounds 40] [--runs 5] [--sessions 3] [--threads 1]
 
-Writes benchmarks/export_speed.json and .md next to this script (``--no-write`` to skip).
+Writes benchmarks/export_speed.json (``_t2`` etc. for other thread counts; ``--no-write`` to
+skip). The forms besides "optimized" show what each part of the rewrite contributes.
 """
 import argparse
 import json
@@ -29,8 +34,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variant", default="xxs")
     ap.add_argument("--input-size", default="192x256")
-    ap.add_argument("--rounds", type=int, default=30, help="alternations")
-    ap.add_argument("--runs", type=int, default=10, help="inferences per model per round")
+    ap.add_argument("--rounds", type=int, default=40, help="alternations")
+    ap.add_argument("--runs", type=int, default=5, help="inferences per session per round")
+    ap.add_argument("--sessions", type=int, default=3, help="sessions per graph")
     ap.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
@@ -59,8 +65,8 @@ def main(argv=None) -> int:
         so.inter_op_num_threads = 1
         return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
-    # The other attention forms of export_modules (same graph passes), for the record:
-    # "reference" was the default optimized export before the token-major form.
+    # What the parts contribute: the same export without the phase-layout decoder tail, and with
+    # the previous (B, 4, N, dim) reference attention form.
     import onnx
 
     from meter_edge.export_modules import to_export_form
@@ -69,25 +75,31 @@ def main(argv=None) -> int:
     from meter_edge.onnx_export import torch_export
 
     model = create_model(args.variant, weights=str(weights) if "weights" in kw else None)
-    sessions = {"plain": session(plain.path), "optimized": session(fast.path)}
-    for form in ("reference", "per_head"):
-        path = tmp / ("%s.onnx" % form)
-        torch_export(to_export_form(model, form), size, path)
+    paths = {"plain": plain.path, "optimized": fast.path}
+    for name, form in (("optimized_no_phase_tail", dict(phase_tail=False)),
+                       ("optimized_reference_attention", dict(attention="reference"))):
+        path = tmp / ("%s.onnx" % name)
+        torch_export(to_export_form(model, **form), size, path)
         onnx.save(optimize_graph(onnx.load(str(path))), str(path))
-        sessions["optimized_" + form] = session(path)
+        paths[name] = path
+    sessions = [(k, session(p)) for k in paths for p in [paths[k]] * args.sessions]
     x = np.random.default_rng(0).standard_normal((1, 3) + tuple(size), dtype=np.float32)
-    for s in sessions.values():
+    for _, s in sessions:
         for _ in range(20):
             s.run(None, {"image": x})
-    times = {k: [] for k in sessions}
+    times = {k: [] for k in paths}
+    best = {k: [] for k in paths}                 # per round: the best run of each graph
     for r in range(args.rounds):
-        order = list(sessions) if r % 2 == 0 else list(sessions)[::-1]  # alternate, and alternate the order
-        for k in order:
-            s = sessions[k]
+        order = sessions if r % 2 == 0 else sessions[::-1]  # alternate, and alternate the order
+        round_times = {k: [] for k in paths}
+        for k, s in order:
             for _ in range(args.runs):
                 t0 = time.perf_counter()
                 s.run(None, {"image": x})
-                times[k].append((time.perf_counter() - t0) * 1e3)
+                round_times[k].append((time.perf_counter() - t0) * 1e3)
+        for k, v in round_times.items():
+            times[k].extend(v)
+            best[k].append(min(v))
 
     def stats(v):
         q = np.percentile(v, [10, 50, 90])
@@ -95,6 +107,7 @@ def main(argv=None) -> int:
                 "p90_ms": round(float(q[2]), 3), "mean_ms": round(statistics.fmean(v), 3), "n": len(v)}
 
     res = {k: stats(v) for k, v in times.items()}
+    paired = {k: round(float(np.median(np.array(best["plain"]) / np.array(v))), 3) for k, v in best.items()}
     speedups = {k: round(res["plain"]["median_ms"] / v["median_ms"], 3) for k, v in res.items()}
     speedups_p10 = {k: round(res["plain"]["p10_ms"] / v["p10_ms"], 3) for k, v in res.items()}
     out = {
@@ -102,8 +115,9 @@ def main(argv=None) -> int:
                 % (args.variant, size[0], size[1]),
         "weights": weights.name if "weights" in kw else "random init",
         "threads": args.threads, "rounds": args.rounds, "runs_per_round": args.runs,
-        "results": res, "speedup_median": speedups["optimized"], "speedups_median": speedups,
-        "speedups_p10": speedups_p10,
+        "sessions_per_graph": args.sessions,
+        "results": res, "speedup": paired["optimized"], "speedups_paired_rounds": paired,
+        "speedups_median": speedups, "speedups_p10": speedups_p10,
         "load_average_1m_before": load_before,
         "ops_plain": plain.ops, "ops_optimized": fast.ops,
         "gate_max_abs_optimized": max(o.max_abs for o in fast.gate.outputs),

@@ -1,32 +1,28 @@
 """Export-only rewrites of METER into an equivalent form that ONNX Runtime runs faster.
 
-``meter_edge.model`` stays the reference (it matches the authors' checkpoints); this module
-builds, from a loaded METER, modules that compute the same function with a graph layout that
-needs fewer Transpose nodes around the transformer:
+``meter_edge.model`` stays the reference (it matches the authors' checkpoints). This module
+builds, from a loaded METER, modules that compute the same function with a better graph:
 
-* The 2x2 unfold + conv2 (1x1 conv, BN, ReLU) becomes ONE 2x2 stride-2 conv whose 4*dim output
-  channels are the four patch offsets: (B, C, 2h, 2w) -> (B, 4*dim, h, w) == (B, 4, dim, N).
-  A Transpose of the last two axes gives (B, 4, N, dim); onnxruntime's 6-D unfold permute
-  with an inner axis of 2 is its slowest Transpose.
-* conv3 (1x1 conv, BN, ReLU) runs as a Linear on the tokens (C < dim: fewer values to move),
-  then (B, 4, N, C) -> (B, C, 4, N) and DepthToSpace (CRD) fold the patches back.
-* ``attention="tokens"`` (the default) replaces both bullets above: conv2 stays a 1x1 conv
-  (a quarter of the 2x2 conv's MACs) and the unfold to token-major (B, N*4, dim) tokens is two
-  cheap Transposes (a per-image 2-D one, then one moving whole 2*dim rows) instead of the
-  6-D one; the fold is the same two in reverse (no DepthToSpace). LayerNorm stays fusable
-  (onnxruntime pushed the (B, 4, N, dim) form's Transpose into norm1 and un-fused it), q, k, v
-  are three MatMuls (no Split/Squeeze, k comes out transposed), the scale is in the q weights.
-  Fastest measured form.
-* ``attention="reference"`` (the previous default): (B, 4, N, dim) tokens with the reference
-  Attention; ``"per_head"``: q, k, v from one broadcast MatMul with per-head weights (no
-  head-split permutes; measured no faster, its broadcast MatMuls cost what the permutes saved).
+* **METER blocks, ``attention="tokens"`` (the default).** See :class:`FastMETERBlock` and
+  :class:`TokenTransformer`.
+  * conv2 stays a 1x1 conv. The unfold to 2-D token-major (B*N*4, dim) tokens is an
+    NCHW -> NHWC permute, which onnxruntime folds into its NCHWc reorder, plus one Transpose
+    that moves whole 2*dim rows. There is no 6-D permute. The fold is the same in reverse.
+  * The Linears run on 2-D tokens, so they export as Gemm, which fuses the MLP's ReLU.
+  * LayerNorm stays fusable.
+  * q, k and v are three MatMuls: no Split/Squeeze, k comes out transposed, and the scale is
+    in the q weights.
+  * Large attention scores are computed in L2-sized chunks.
+* ``attention="reference"``: the previous default, (B, 4, N, dim) tokens with the reference
+  Attention. ``"per_head"``: q, k and v from one broadcast MatMul with per-head weights. Both
+  are kept for the benchmark record; both are slower.
+* **The decoder's last up block and output conv run in phase layout** (:class:`PhaseTail`).
+  They are the convs with 8 and 1 output channels, the worst case for NCHWc kernels.
 
-Measured alternatives that lost (benchmarks/export_speed.md): a fully channel-first
-transformer (W @ x MatMuls, LayerNorm over axis 2: no Gemm/LayerNorm fusion in onnxruntime)
-and a 2x2 stride-2 ConvTranspose for the fold (4x the MACs of conv3).
+Measured alternatives that lost are in benchmarks/export_speed.md.
 
-Everything is exact in real arithmetic; in float32 the sums run in another order, so results
-differ by rounding only (the gate measures it). Torch side (host only).
+Everything is exact in real arithmetic. In float32 the sums run in another order, so results
+differ by rounding only; the gate measures it. Torch side (host only).
 """
 import torch
 import torch.nn.functional as F
@@ -280,6 +276,24 @@ def phase_stride2_weight(w: torch.Tensor) -> torch.Tensor:
     return k.reshape(cout * 4, cin, 4, 4)
 
 
+def phase_to_phase2_weight(w: torch.Tensor) -> torch.Tensor:
+    """A full-resolution 3x3 conv (stride 1, pad 1) weight (cout, cin, 3, 3) -> a 4x4 stride-2
+    conv (pad 1) weight (cout*16, cin*4, 4, 4) from the input's phase layout to the output's
+    4x4 phase layout (channel c*16 + A*4 + B holds output pixel (4i + A, 4j + B): DepthToSpace
+    with blocksize 4). Used for METER's 1-channel output conv, whose 4 phase channels would
+    fill a quarter of an NCHWc block; 16 fill it."""
+    cout, cin = w.shape[:2]
+    k = w.new_zeros(cout, 4, 4, cin, 2, 2, 4, 4)
+    for big_a in range(4):
+        for dh in (-1, 0, 1):
+            ah, kh = (big_a + dh) % 2, (big_a + dh) // 2 + 1
+            for big_b in range(4):
+                for dw in (-1, 0, 1):
+                    bw, kw = (big_b + dw) % 2, (big_b + dw) // 2 + 1
+                    k[:, big_a, big_b, :, ah, bw, kh, kw] += w[:, :, dh + 1, dw + 1]
+    return k.reshape(cout * 16, cin * 4, 4, 4)
+
+
 def _folded_separable(sep) -> torch.Tensor:
     """SeparableConv (3x3 conv then 1x1 conv, no biases) as one 3x3 weight."""
     w1, w2 = sep.depthwise.weight.detach(), sep.pointwise.weight.detach()[:, :, 0, 0]
@@ -291,8 +305,10 @@ class PhaseTail(nn.Module):
 
     u = ConvTranspose(d) in phase layout (2x2 conv on d), z = ReLU(conv3x3(u) + conv3x3(skip))
     with the skip half as a 4x4 stride-2 conv straight from the full-resolution skip, depth =
-    conv3x3(z) with 4 phase outputs, then DepthToSpace. The official zero padding of a skip
-    smaller than the ConvTranspose output (top/left first) is applied as an explicit pad."""
+    conv3x3(z) as a 4x4 stride-2 conv to 16 phase outputs, then DepthToSpace(4). The official
+    zero padding of a skip smaller than the ConvTranspose output (top/left first) is applied as
+    an explicit pad. Needs an even number of rows and columns at the input's resolution (every
+    valid METER size has a multiple of 8)."""
 
     def __init__(self, up, out_conv: nn.Conv2d):
         super().__init__()
@@ -306,8 +322,8 @@ class PhaseTail(nn.Module):
         self.mix_skip = nn.Conv2d(wf.shape[1] - cout, cout * 4, 4, stride=2, padding=1, bias=False)
         self.mix_skip.weight.data.copy_(phase_stride2_weight(wf[:, cout:]))
         wo = out_conv.weight.detach()                                    # (1, cout, 3, 3)
-        self.out = nn.Conv2d(cout * 4, wo.shape[0] * 4, 3, padding=1, bias=False)
-        self.out.weight.data.copy_(phase_conv3x3_weight(wo))
+        self.out = nn.Conv2d(cout * 4, wo.shape[0] * 16, 4, stride=2, padding=1, bias=False)
+        self.out.weight.data.copy_(phase_to_phase2_weight(wo))
 
     def forward(self, d, skip):
         h, w = d.shape[-2:]
@@ -315,8 +331,8 @@ class PhaseTail(nn.Module):
         if dh or dw:                                                     # as UpBlock.forward
             skip = F.pad(skip, (min(dw, 1), dw - min(dw, 1), min(dh, 1), dh - min(dh, 1)))
         u = self.up(F.pad(d, (0, 1, 0, 1)))                              # (B, cout*4, h, w)
-        z = torch.relu(self.mix_up(u) + self.mix_skip(skip))
-        return F.pixel_shuffle(self.out(z), 2)                           # (B, 1, 2h, 2w)
+        z = torch.relu(self.mix_up(u) + self.mix_skip(skip))             # (B, cout*4, h, w)
+        return F.pixel_shuffle(self.out(z), 4)                           # (B, 1, 2h, 2w)
 
 
 class FastDecoder(nn.Module):

@@ -268,7 +268,6 @@ def _layernorm_nodes(graph) -> Set[str]:
     """Output names of the nodes of decomposed LayerNorms: a ReduceMean whose input x also feeds a
     Sub(x, mean), then Pow, ReduceMean, Add(eps), Sqrt, Div (and LayerNormalization nodes)."""
     prod = {o: n for n in graph.node for o in n.output}
-    cons = _consumers(graph)
     keep = set()  # type: Set[str]
     for n in graph.node:
         if n.op_type == "LayerNormalization":
@@ -322,7 +321,6 @@ def convert_to_fp16(model, keep_fp32: Iterable[str] = ("layernorm", "softmax")):
     prec = {}  # type: Dict[str, int]
     for i in g.input:
         prec[i.name] = FLOAT
-    init_names = {t.name for t in g.initializer}
     # initializers and Constants: fp16 when every consumer is an fp16 node
     cons = _consumers(g)
 

@@ -156,20 +156,23 @@ def test_export_form_equals_the_reference_model(attention):
 def test_phase_layout_weights_are_exact_reindexings():
     import torch.nn.functional as F
 
-    from meter_edge.export_modules import phase_conv3x3_weight, phase_stride2_weight, subpixel_convt_weight
+    from meter_edge.export_modules import (phase_conv3x3_weight, phase_stride2_weight, phase_to_phase2_weight,
+                                           subpixel_convt_weight)
 
     g = torch.Generator().manual_seed(0)
-    d = torch.randn(2, 5, 6, 7, generator=g, dtype=torch.float64)
+    d = torch.randn(2, 5, 6, 8, generator=g, dtype=torch.float64)
     wt = torch.randn(5, 3, 3, 3, generator=g, dtype=torch.float64)
-    u = F.conv_transpose2d(d, wt, stride=2, padding=1, output_padding=1)          # (2, 3, 12, 14)
+    u = F.conv_transpose2d(d, wt, stride=2, padding=1, output_padding=1)          # (2, 3, 12, 16)
     got = F.conv2d(F.pad(d, (0, 1, 0, 1)), subpixel_convt_weight(wt))
     torch.testing.assert_close(F.pixel_shuffle(got, 2), u)
     w = torch.randn(4, 3, 3, 3, generator=g, dtype=torch.float64)
-    full = F.conv2d(u, w, padding=1)                                              # (2, 4, 12, 14)
+    full = F.conv2d(u, w, padding=1)                                              # (2, 4, 12, 16)
     torch.testing.assert_close(F.conv2d(F.pixel_unshuffle(u, 2), phase_conv3x3_weight(w), padding=1),
                                F.pixel_unshuffle(full, 2))
     torch.testing.assert_close(F.conv2d(u, phase_stride2_weight(w), stride=2, padding=1),
                                F.pixel_unshuffle(full, 2))
+    torch.testing.assert_close(F.conv2d(F.pixel_unshuffle(u, 2), phase_to_phase2_weight(w), stride=2, padding=1),
+                               F.pixel_unshuffle(full, 4))
 
 
 def test_attention_chunks_keep_each_chunk_under_the_limit():
