@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .graph_opt import NCHWC_BLOCK
 from .model import METER, METERBlock, Transformer
 
 NORMALIZATIONS_IN_GRAPH = ("standardize", "unit", "imagenet")
@@ -354,11 +355,14 @@ class FastDecoder(nn.Module):
 ATTENTION_FORMS = ("reference", "per_head", "tokens")
 
 
-def to_export_form(model: nn.Module, attention: str = "tokens", phase_tail: bool = True) -> nn.Module:
+def to_export_form(model: nn.Module, attention: str = "tokens", phase_tail: object = "auto") -> nn.Module:
     """A copy of ``model`` (METER, or :class:`NormalizedModel` around one) whose METER blocks are
     :class:`FastMETERBlock` (transformer in the ``attention`` form, see ATTENTION_FORMS) and,
-    with ``phase_tail``, whose decoder is :class:`FastDecoder`. The input is not modified. Eval
-    mode only (BN statistics are folded). Raises ValueError for an unknown ``attention`` form."""
+    with ``phase_tail``, whose decoder is :class:`FastDecoder`. ``"auto"``: only where the last
+    up block has fewer output channels than onnxruntime's NCHWc block (XXS: 8). S and XS have
+    16, and there the phase form only adds MACs (measured 1.071x -> 1.063x for S). The input
+    is not modified. Eval mode only (BN statistics are folded). Raises ValueError for an
+    unknown ``attention`` form."""
     if attention not in ATTENTION_FORMS:
         raise ValueError("unknown attention form %r: choose one of %s" % (attention, ATTENTION_FORMS))
     import copy
@@ -369,6 +373,8 @@ def to_export_form(model: nn.Module, attention: str = "tokens", phase_tail: bool
         raise TypeError("to_export_form needs a METER model, got %s" % type(meter).__name__)
     with torch.no_grad():
         meter.encoder.mvit = nn.ModuleList([FastMETERBlock(b, attention) for b in meter.encoder.mvit])
+        if phase_tail == "auto":
+            phase_tail = meter.decoder.ups_block_3.conv2d_transpose.out_channels < NCHWC_BLOCK
         if phase_tail:
             meter.decoder = FastDecoder(meter.decoder)
     return m

@@ -153,6 +153,20 @@ def test_export_form_equals_the_reference_model(attention):
         to_export_form(model, "flash")
 
 
+def test_phase_tail_only_where_it_pays_and_exact_where_forced():
+    from meter_edge.export_modules import to_export_form
+    from meter_edge.model import create_model
+
+    torch.manual_seed(0)
+    s = create_model("s")                                   # last up block: 16 channels, NCHWc-aligned
+    assert to_export_form(s).decoder.__class__.__name__ == "Decoder"
+    forced = to_export_form(s, phase_tail=True)
+    assert forced.decoder.__class__.__name__ == "FastDecoder"
+    x = torch.randn(1, 3, 64, 60, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        torch.testing.assert_close(forced(x), s(x), atol=1e-3, rtol=1e-4)
+
+
 def test_phase_layout_weights_are_exact_reindexings():
     import torch.nn.functional as F
 
