@@ -85,10 +85,11 @@ class FastTransformer(nn.Module):
         return self.ff(self.norm2(x)) + x
 
 
-# Attention scores larger than this (bytes per image) are computed in chunks of (offset, head)
-# sequences, so that the chunk's scores stay in a core's L2 cache between the QK^T MatMul, the
-# Softmax and the attn @ V MatMul (measured: 4 chunks of METER-XXS's 192-token block 1 saved
-# about 3 % of the whole graph on a 2 MiB-L2 core; benchmarks/export_speed.md).
+# Attention scores larger than this (bytes per image) are computed in chunks of patch offsets
+# (each with all its heads), so that a chunk's scores stay in a core's L2 cache between the
+# QK^T MatMul, the Softmax and the attn @ V MatMul (measured: 4 chunks of METER-XXS's
+# 192-token block 1 saved 1-3 % of the whole graph on a 2 MiB-L2 core;
+# benchmarks/export_speed.md).
 ATTENTION_CHUNK_BYTES = 1 << 20
 
 
