@@ -48,7 +48,9 @@ def register(app: typer.Typer) -> None:
         fp16: bool = typer.Option(False, "--fp16", help="FP16 weights/activations; input and output stay float32."),
         fp16_keep_fp32: str = typer.Option("layernorm,softmax", "--fp16-keep-fp32",
                                            help="With --fp16: ops kept in FP32 (layernorm, softmax, or none)."),
-        no_optimize: bool = typer.Option(False, "--no-optimize", help="Plain torch.onnx.export graph: the same function, slower; a fallback for a runtime that mishandles the optimized one."),
+        no_optimize: bool = typer.Option(False, "--no-optimize",
+                                         help="Plain torch.onnx.export graph: the same function, slower; "
+                                              "a fallback for a runtime that mishandles the optimized one."),
         bake_normalization: bool = typer.Option(False, "--bake-normalization",
                                                 help="Normalize inside the graph: it takes RGB in [0, 1]."),
         output: Optional[Path] = typer.Option(None, "--output", "-o", help="Where to write the .onnx file."),
