@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .graph_opt import NCHWC_BLOCK
-from .model import METER, METERBlock, Transformer
+from .model import METER, METERBlock, Transformer, pad_skip
 
 NORMALIZATIONS_IN_GRAPH = ("standardize", "unit", "imagenet")
 
@@ -328,10 +328,7 @@ class PhaseTail(nn.Module):
         self.out.weight.data.copy_(phase_to_phase2_weight(wo))
 
     def forward(self, d, skip):
-        h, w = d.shape[-2:]
-        dh, dw = 2 * h - skip.shape[-2], 2 * w - skip.shape[-1]
-        if dh or dw:                                                     # as UpBlock.forward
-            skip = F.pad(skip, (min(dw, 1), dw - min(dw, 1), min(dh, 1), dh - min(dh, 1)))
+        skip = pad_skip(skip, 2 * d.shape[-2], 2 * d.shape[-1])
         u = self.up(F.pad(d, (0, 1, 0, 1)))                              # (B, cout*4, h, w)
         z = torch.relu(self.mix_up(u) + self.mix_skip(skip))             # (B, cout*4, h, w)
         return F.pixel_shuffle(self.out(z), 4)                           # (B, 1, 2h, 2w)

@@ -180,6 +180,17 @@ class Encoder(nn.Module):
         return t, y1, y2, y3
 
 
+def pad_skip(skip, h: int, w: int):
+    """Zero-pad a decoder skip (B, C, h', w') to (B, C, h, w) as the official code does: its
+    width gets one zero column on the left, then the rest on the right. Height is padded the
+    same way (top, then bottom): it never differs at the official sizes, and it lets every size
+    that passes the unfold run."""
+    dh, dw = h - skip.shape[-2], w - skip.shape[-1]
+    if dw or dh:
+        skip = F.pad(skip, (min(dw, 1), dw - min(dw, 1), min(dh, 1), dh - min(dh, 1)))
+    return skip
+
+
 class UpBlock(nn.Module):
     """Transposed conv x2, zero-pad the skip to match, concat, 3x3+1x1 conv, ReLU."""
 
@@ -190,13 +201,7 @@ class UpBlock(nn.Module):
 
     def forward(self, x, skip):
         x = self.conv2d_transpose(x)                                   # (B, cout, 2h, 2w)
-        # The official code pads the skip's width with one zero column on the left, then one
-        # on the right. Height is padded the same way (top, then bottom): it never differs at
-        # the official sizes, and it lets every size that passes the unfold run.
-        dw = x.shape[-1] - skip.shape[-1]
-        dh = x.shape[-2] - skip.shape[-2]
-        if dw or dh:
-            skip = F.pad(skip, (min(dw, 1), dw - min(dw, 1), min(dh, 1), dh - min(dh, 1)))
+        skip = pad_skip(skip, x.shape[-2], x.shape[-1])
         return self.end_up_layer(torch.cat([x, skip], dim=1))
 
 
