@@ -12,6 +12,8 @@ builds, from a loaded METER, modules that compute the same function with a bette
   * LayerNorm stays fusable.
   * q, k and v are three MatMuls: no Split/Squeeze, k comes out transposed, and the scale is
     in the q weights.
+  * conv3 (1x1, BN) is folded with the MLP's second Linear and its residual Add into two
+    Gemms (:class:`TokenTransformer` ``then``).
   * Large attention scores are computed in L2-sized chunks.
 * ``attention="reference"``: the previous default, (B, 4, N, dim) tokens with the reference
   Attention. ``"per_head"``: q, k and v from one broadcast MatMul with per-head weights. Both
@@ -24,6 +26,8 @@ Measured alternatives that lost are in benchmarks/export_speed.md.
 Everything is exact in real arithmetic. In float32 the sums run in another order, so results
 differ by rounding only; the gate measures it. Torch side (host only).
 """
+from typing import Optional
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -114,9 +118,9 @@ class TokenAttention(nn.Module):
         self.heads, self.head_dim = attn.heads, attn.head_dim
         inner = attn.heads * attn.head_dim
         w = attn.to_qkv.weight.detach()                                   # (3*inner, dim)
-        self.to_q = nn.Linear(w.shape[1], inner, bias=False)
-        self.to_k = nn.Linear(w.shape[1], inner, bias=False)
-        self.to_v = nn.Linear(w.shape[1], inner, bias=False)
+        self.to_q = nn.Linear(w.shape[1], inner, bias=False, dtype=w.dtype)
+        self.to_k = nn.Linear(w.shape[1], inner, bias=False, dtype=w.dtype)
+        self.to_v = nn.Linear(w.shape[1], inner, bias=False, dtype=w.dtype)
         self.to_q.weight.data.copy_(w[:inner] * attn.scale)
         self.to_k.weight.data.copy_(w[inner:2 * inner])
         self.to_v.weight.data.copy_(w[2 * inner:])
@@ -145,17 +149,37 @@ class TokenTransformer(nn.Module):
     """:class:`meter_edge.model.Transformer` on 2-D (B*N*4, dim) tokens (LayerNorm and MLP act
     per token, so only the attention needs the layout). 2-D on purpose: the Linears export as
     ONNX Gemm, which onnxruntime fuses with the MLP's ReLU (a 3-D MatMul + Add gets reshapes
-    around its Gemm and keeps the ReLU separate)."""
+    around its Gemm and keeps the ReLU separate).
 
-    def __init__(self, t: Transformer):
+    With ``then`` (a Linear dim -> C applied to the output; the METER block's conv3), the MLP's
+    second Linear, the residual Add and ``then`` are folded: the layer's output x3 = x2 +
+    W2 h + b2 feeds nothing but ``then``, so then(x3) = W3 x2 + (W3 W2) h + W3 b2 + b3, two
+    Gemms (the first one's result is the second one's C input) with a hidden -> C weight
+    instead of hidden -> dim (METER: C < dim) and no Add."""
+
+    def __init__(self, t: Transformer, then: Optional[nn.Linear] = None):
         super().__init__()
         (attn_pre, ff_pre), = t.layers
         self.norm1, self.attn = attn_pre.norm, TokenAttention(attn_pre.fn)
         self.norm2, self.ff = ff_pre.norm, ff_pre.fn
+        self.folded = then is not None
+        if self.folded:
+            ff_out = self.ff.net[3]
+            w3, b3 = then.weight.detach(), then.bias.detach()
+            self.ff_in = self.ff.net[0]                                   # dim -> hidden, then ReLU
+            del self.ff
+            self.skip_then = nn.Linear(w3.shape[1], w3.shape[0], dtype=w3.dtype)  # W3 x2 + W3 b2 + b3
+            self.skip_then.weight.data.copy_(w3)
+            self.skip_then.bias.data.copy_(b3 + w3 @ ff_out.bias.detach())
+            self.hidden_then = nn.Parameter((w3 @ ff_out.weight.detach()).t().contiguous(),
+                                            requires_grad=False)          # (hidden, C)
 
     def forward(self, x, b: int):                                     # (B*N*4, dim)
         x = self.attn(self.norm1(x), b) + x
-        return self.ff(self.norm2(x)) + x
+        if not self.folded:
+            return self.ff(self.norm2(x)) + x
+        h = torch.relu(self.ff_in(self.norm2(x)))                        # (B*N*4, hidden)
+        return torch.addmm(self.skip_then(x), h, self.hidden_then)      # (B*N*4, C): then(x3)
 
 
 class FastMETERBlock(nn.Module):
@@ -190,13 +214,16 @@ class FastMETERBlock(nn.Module):
             self.unfold_conv.weight.data.copy_(wu)
             self.unfold_conv.bias.data.copy_(b2.repeat(4))
         self.dim = dim
-        self.transformer = TokenTransformer(blk.transformer) if self.tokens \
-            else FastTransformer(blk.transformer, attention)
         c3, bn3 = blk.conv3[0], blk.conv3[1]
         w3, b3 = fold_bn(c3.weight.detach()[:, :, 0, 0], None, bn3)    # (C, dim), (C,)
-        self.fold_linear = nn.Linear(dim, w3.shape[0])
-        self.fold_linear.weight.data.copy_(w3)
-        self.fold_linear.bias.data.copy_(b3)
+        fold_linear = nn.Linear(dim, w3.shape[0])
+        fold_linear.weight.data.copy_(w3)
+        fold_linear.bias.data.copy_(b3)
+        if self.tokens:                                               # conv3 folded into the MLP
+            self.transformer = TokenTransformer(blk.transformer, then=fold_linear)
+        else:
+            self.transformer = FastTransformer(blk.transformer, attention)
+            self.fold_linear = fold_linear
 
     def forward(self, x):
         y = self.conv1(x)                                             # (B, C, 2h, 2w)
@@ -211,7 +238,7 @@ class FastMETERBlock(nn.Module):
             d = self.dim
             t = torch.relu(self.unfold_1x1(y)).permute(0, 2, 3, 1)          # (B, 2h, 2w, dim)
             t = t.reshape(b, h, 2, w, 2 * d).transpose(2, 3).reshape(b * h * w * 4, d)
-            t = torch.relu(self.fold_linear(self.transformer(t, b)))      # (B*N*4, C)
+            t = torch.relu(self.transformer(t, b))                        # (B*N*4, C): conv3 included
             c = t.shape[-1]
             t = t.reshape(b, h, w, 2, 2 * c).transpose(2, 3).reshape(b, hh, ww, c)
             return self.conv4(torch.cat([t.permute(0, 3, 1, 2), x], dim=1))

@@ -153,6 +153,29 @@ def test_export_form_equals_the_reference_model(attention):
         to_export_form(model, "flash")
 
 
+def test_token_transformer_folds_conv3_into_the_mlp_exactly():
+    # conv3 after the transformer: then(x2 + W2 h + b2) computed as W3 x2 + (W3 W2) h + ... (no Add,
+    # and a hidden -> C weight instead of hidden -> dim); float64, so only the algebra is tested
+    from meter_edge.export_modules import TokenTransformer
+    from meter_edge.model import Transformer, unfold_patches
+
+    torch.manual_seed(0)
+    t = Transformer(16, 32, 4, 8).double().eval()
+    for p in t.parameters():
+        p.data.normal_(0, 0.3)
+    then = torch.nn.Linear(16, 12).double()
+    folded = TokenTransformer(t, then=then).eval()
+    assert not hasattr(folded, "ff") and folded.hidden_then.shape == (32, 12)
+    x = torch.randn(2, 16, 6, 8, dtype=torch.float64)                    # (B, dim, 2h, 2w)
+    seq = unfold_patches(x)                                              # (B, 4, N, dim)
+    tokens = seq.permute(0, 2, 1, 3).reshape(-1, 16)                     # token-major rows (b*N + n)*4 + p
+    with torch.no_grad():
+        want = then(t(seq)).permute(0, 2, 1, 3).reshape(-1, 12)
+        torch.testing.assert_close(folded(tokens, 2), want, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(TokenTransformer(t)(tokens, 2), t(seq).permute(0, 2, 1, 3).reshape(-1, 16),
+                                   rtol=1e-12, atol=1e-12)
+
+
 def test_phase_tail_only_where_it_pays_and_exact_where_forced():
     from meter_edge.export_modules import to_export_form
     from meter_edge.model import create_model
