@@ -161,13 +161,14 @@ class TokenTransformer(nn.Module):
         super().__init__()
         (attn_pre, ff_pre), = t.layers
         self.norm1, self.attn = attn_pre.norm, TokenAttention(attn_pre.fn)
-        self.norm2, self.ff = ff_pre.norm, ff_pre.fn
+        self.norm2 = ff_pre.norm
         self.folded = then is not None
-        if self.folded:
-            ff_out = self.ff.net[3]
+        if not self.folded:
+            self.ff = ff_pre.fn
+        else:
+            ff_in, ff_out = ff_pre.fn.net[0], ff_pre.fn.net[3]
             w3, b3 = then.weight.detach(), then.bias.detach()
-            self.ff_in = self.ff.net[0]                                   # dim -> hidden, then ReLU
-            del self.ff
+            self.ff_in = ff_in                                            # dim -> hidden, then ReLU
             self.skip_then = nn.Linear(w3.shape[1], w3.shape[0], dtype=w3.dtype)  # W3 x2 + W3 b2 + b3
             self.skip_then.weight.data.copy_(w3)
             self.skip_then.bias.data.copy_(b3 + w3 @ ff_out.bias.detach())
