@@ -166,9 +166,8 @@ class TokenTransformer(nn.Module):
         if not self.folded:
             self.ff = ff_pre.fn
         else:
-            ff_in, ff_out = ff_pre.fn.net[0], ff_pre.fn.net[3]
+            self.ff_in, ff_out = ff_pre.fn.net[0], ff_pre.fn.net[3]         # ff_in: dim -> hidden, then ReLU
             w3, b3 = then.weight.detach(), then.bias.detach()
-            self.ff_in = ff_in                                            # dim -> hidden, then ReLU
             self.skip_then = nn.Linear(w3.shape[1], w3.shape[0], dtype=w3.dtype)  # W3 x2 + W3 b2 + b3
             self.skip_then.weight.data.copy_(w3)
             self.skip_then.bias.data.copy_(b3 + w3 @ ff_out.bias.detach())
