@@ -26,7 +26,8 @@ Measured alternatives that lost are in benchmarks/export_speed.md.
 Everything is exact in real arithmetic. In float32 the sums run in another order, so results
 differ by rounding only; the gate measures it. Torch side (host only).
 """
-from typing import Optional
+import math
+from typing import Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -106,43 +107,128 @@ def attention_chunks(sequences: int, tokens: int, limit: int = ATTENTION_CHUNK_B
     return sequences
 
 
+# Softmax as Exp without the max subtraction (see :func:`attention_bounds`): allowed where, for
+# every input, each score is within +-EXP_SCORE_LIMIT (each exp(s) then lies in [1.6e-28,
+# 6.2e27], a normal float32 with full precision) and ln(N) + score bound + ln(1 + v bound) <=
+# EXP_SUM_LIMIT (every unnormalized sum of N terms stays below 8e36; float32's max is 3.4e38).
+EXP_SCORE_LIMIT = 64.0
+EXP_SUM_LIMIT = 85.0
+
+
+def attention_bounds(norm: nn.LayerNorm, attn) -> Tuple[float, float]:
+    """Bounds that hold for ANY input on (the largest |score| of any head, the largest |v| entry)
+    of ``attn`` (:class:`meter_edge.model.Attention`) applied to ``norm``'s output.
+
+    LayerNorm's output is y = gamma * u + beta, where u = (x - mean) / sqrt(var + eps) has zero
+    mean and |u| <= sqrt(dim). So for a head's projection W: |W y| <= ||W diag(gamma) P||_2
+    sqrt(dim) + |W beta|, with P the projection onto zero-mean vectors. A score is
+    scale * q.k <= scale |q| |k|, and a v entry is at most |v|. Computed in float64."""
+    d = norm.normalized_shape[-1]
+    g = norm.weight.detach().double() if norm.weight is not None else torch.ones(d, dtype=torch.float64)
+    beta = norm.bias.detach().double() if norm.bias is not None else torch.zeros(d, dtype=torch.float64)
+    proj = torch.eye(d, dtype=torch.float64) - 1.0 / d
+    inner = attn.heads * attn.head_dim
+    w = attn.to_qkv.weight.detach().double()                             # (3*inner, dim)
+
+    def norm_bound(wh):                                                 # bound on |wh @ y|
+        return float(torch.linalg.matrix_norm(wh * g @ proj, 2)) * d ** 0.5 + float((wh @ beta).norm())
+
+    score, value = 0.0, 0.0
+    for h in range(attn.heads):
+        rows = slice(h * attn.head_dim, (h + 1) * attn.head_dim)
+        q, k, v = (norm_bound(w[t * inner:(t + 1) * inner][rows]) for t in range(3))
+        score, value = max(score, attn.scale * q * k), max(value, v)
+    return score, value
+
+
+def _chunked(fn, chunks: int, q, k, v):
+    """fn(q, k, v) over ``chunks`` equal chunks of axis 1 (patch offsets), concatenated; no
+    Split or Concat when chunks is 1."""
+    if chunks == 1:
+        return fn(q, k, v)
+    p = q.shape[1] // chunks
+    return torch.cat([fn(*t) for t in zip(q.split(p, 1), k.split(p, 1), v.split(p, 1))], dim=1)
+
+
 class TokenAttention(nn.Module):
     """:class:`meter_edge.model.Attention` on 2-D token-major tokens (B*N*4, dim): row
     (b*N + n)*4 + p is patch offset p of position n of image b. q, k and v come from three
-    Linears on row slices of to_qkv (no Split/Squeeze), k is produced already transposed
-    (B, 4, heads, hd, N), the 1/sqrt(hd) scale is folded into the q weights, and large score
-    tensors are computed in :func:`attention_chunks` chunks."""
+    Linears on row slices of to_qkv (no Split/Squeeze), the 1/sqrt(hd) scale is folded into the
+    q weights, and large score tensors are computed in :func:`attention_chunks` chunks.
 
-    def __init__(self, attn):
+    With ``norm`` (the LayerNorm in front) and ``exp_softmax``, where :func:`attention_bounds`
+    proves the scores small enough (EXP_SCORE_LIMIT, EXP_SUM_LIMIT), softmax(s) @ v becomes
+    num / den of (v | 1)^T @ exp(s^T): scores are computed transposed (keys x queries, from k
+    and q^T), Exp replaces Softmax (no max pass, no normalizing pass), and the ones row that
+    to_v appends to each head (zero weights, bias 1) makes the same MatMul produce the
+    denominators. q^T, (v | 1)^T and the output go through single-axis permutes, which
+    onnxruntime runs as 2-D transposes. Otherwise k comes out transposed and Softmax stays."""
+
+    def __init__(self, attn, norm: Optional[nn.LayerNorm] = None, exp_softmax: bool = True):
         super().__init__()
-        self.heads, self.head_dim = attn.heads, attn.head_dim
-        inner = attn.heads * attn.head_dim
+        self.heads, self.head_dim = hs, hd = attn.heads, attn.head_dim
+        inner = hs * hd
         w = attn.to_qkv.weight.detach()                                   # (3*inner, dim)
-        self.to_q = nn.Linear(w.shape[1], inner, bias=False, dtype=w.dtype)
-        self.to_k = nn.Linear(w.shape[1], inner, bias=False, dtype=w.dtype)
-        self.to_v = nn.Linear(w.shape[1], inner, bias=False, dtype=w.dtype)
+        dim = w.shape[1]
+        self.to_q = nn.Linear(dim, inner, bias=False, dtype=w.dtype)
+        self.to_k = nn.Linear(dim, inner, bias=False, dtype=w.dtype)
         self.to_q.weight.data.copy_(w[:inner] * attn.scale)
         self.to_k.weight.data.copy_(w[inner:2 * inner])
-        self.to_v.weight.data.copy_(w[2 * inner:])
+        self.score_bound, self.v_bound = attention_bounds(norm, attn) if norm is not None else (math.inf, math.inf)
+        self.exp_softmax = exp_softmax and self.score_bound <= EXP_SCORE_LIMIT
+        if self.exp_softmax:                                              # v of each head, then a 1
+            self.to_v = nn.Linear(dim, hs * (hd + 1), bias=True, dtype=w.dtype)
+            wv = torch.zeros(hs, hd + 1, dim, dtype=w.dtype)
+            wv[:, :hd] = w[2 * inner:].reshape(hs, hd, dim)
+            bv = torch.zeros(hs, hd + 1, dtype=w.dtype)
+            bv[:, hd] = 1
+            self.to_v.weight.data.copy_(wv.reshape(-1, dim))
+            self.to_v.bias.data.copy_(bv.reshape(-1))
+        else:
+            self.to_v = nn.Linear(dim, inner, bias=False, dtype=w.dtype)
+            self.to_v.weight.data.copy_(w[2 * inner:])
         self.to_out = attn.to_out[0]
+        if self.exp_softmax:
+            # (o_h | 1) per head -> dim: to_out's weight, and its bias on head 0's ones row
+            wo, bo = self.to_out.weight.detach(), self.to_out.bias.detach()        # (dim, inner), (dim,)
+            wa = torch.zeros(hs, hd + 1, wo.shape[0], dtype=wo.dtype)
+            wa[:, :hd] = wo.t().reshape(hs, hd, -1)
+            wa[0, hd] = bo
+            self.out_ones = nn.Parameter(wa.reshape(hs * (hd + 1), -1), requires_grad=False)
 
-    def forward(self, x, b: int):
-        p = 4                                                             # x: (B*N*4, dim)
+    def exp_form_safe(self, tokens: int) -> bool:
+        """Whether the Exp form is exact-safe for sequences of ``tokens`` tokens."""
+        return self.exp_softmax and (math.log(tokens) + self.score_bound + math.log1p(self.v_bound)
+                                     <= EXP_SUM_LIMIT)
+
+    def forward(self, x, b: int, residual=None):
+        """Attention of the tokens x (B*N*4, dim), plus ``residual`` (same shape) if given."""
+        p = 4
         n = x.shape[0] // (b * p)
         hs, hd = self.heads, self.head_dim
-        # 5-D permutes: measured 3x faster in onnxruntime than the same data movement written
-        # as a 4-D (B, N, 4*heads, hd) -> (B, 4*heads, N, hd) permute.
+        c = attention_chunks(p, n, ATTENTION_CHUNK_BYTES // hs)          # chunks of patch offsets
+        if self.exp_form_safe(n):
+            qt = self.to_q(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)     # (B, 4, heads, hd, N)
+            k = self.to_k(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)      # (B, 4, heads, N, hd)
+            vt = self.to_v(x).reshape(b, n, p, hs, hd + 1).permute(0, 2, 3, 4, 1)  # (B, 4, heads, hd+1, N)
+            o = _chunked(lambda qc, kc, vc: torch.matmul(vc, torch.exp(torch.matmul(kc, qc))), c, qt, k, vt)
+            # rows 0..hd-1: numerators, row hd: the denominator. Dividing all rows keeps a row
+            # of exact ones (den / den), which carries to_out's bias through its weight.
+            o = (o / o[:, :, :, hd:]).permute(0, 4, 1, 2, 3).reshape(b * n * p, hs * (hd + 1))
+            if residual is None:
+                return torch.matmul(o, self.out_ones)
+            return torch.addmm(residual, o, self.out_ones)                  # one Gemm: C = residual
         q = self.to_q(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
         k = self.to_k(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)  # (B, 4, heads, hd, N)
-        v = self.to_v(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
-        c = attention_chunks(p, n, ATTENTION_CHUNK_BYTES // hs)          # chunks of patch offsets
-        if c == 1:
-            o = torch.matmul(torch.softmax(torch.matmul(q, k), dim=-1), v)
-        else:
-            parts = [torch.matmul(torch.softmax(torch.matmul(qc, kc), dim=-1), vc)
-                     for qc, kc, vc in zip(q.split(p // c, 1), k.split(p // c, 1), v.split(p // c, 1))]
-            o = torch.cat(parts, dim=1)                                   # (B, 4, heads, N, hd)
-        return self.to_out(o.permute(0, 3, 1, 2, 4).reshape(b * n * p, hs * hd))
+        v = self.to_v(x)
+        if self.exp_softmax:                                              # bounds hold, N too large
+            v = v.reshape(-1, hs, hd + 1)[:, :, :hd]
+        # 5-D permutes: measured 3x faster in onnxruntime than the same data movement written
+        # as a 4-D (B, N, 4*heads, hd) -> (B, 4*heads, N, hd) permute.
+        v = v.reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)            # (B, 4, heads, N, hd)
+        o = _chunked(lambda qc, kc, vc: torch.matmul(torch.softmax(torch.matmul(qc, kc), dim=-1), vc), c, q, k, v)
+        o = self.to_out(o.permute(0, 3, 1, 2, 4).reshape(b * n * p, hs * hd))
+        return o if residual is None else o + residual
 
 
 class TokenTransformer(nn.Module):
@@ -157,10 +243,11 @@ class TokenTransformer(nn.Module):
     Gemms (the first one's result is the second one's C input) with a hidden -> C weight
     instead of hidden -> dim (METER: C < dim) and no Add."""
 
-    def __init__(self, t: Transformer, then: Optional[nn.Linear] = None):
+    def __init__(self, t: Transformer, then: Optional[nn.Linear] = None, exp_softmax: bool = True):
         super().__init__()
         (attn_pre, ff_pre), = t.layers
-        self.norm1, self.attn = attn_pre.norm, TokenAttention(attn_pre.fn)
+        self.norm1 = attn_pre.norm
+        self.attn = TokenAttention(attn_pre.fn, norm=attn_pre.norm, exp_softmax=exp_softmax)
         self.norm2 = ff_pre.norm
         self.folded = then is not None
         if not self.folded:
@@ -175,7 +262,7 @@ class TokenTransformer(nn.Module):
                                             requires_grad=False)          # (hidden, C)
 
     def forward(self, x, b: int):                                     # (B*N*4, dim)
-        x = self.attn(self.norm1(x), b) + x
+        x = self.attn(self.norm1(x), b, residual=x)
         if not self.folded:
             return self.ff(self.norm2(x)) + x
         h = torch.relu(self.ff_in(self.norm2(x)))                        # (B*N*4, hidden)
@@ -192,7 +279,7 @@ class FastMETERBlock(nn.Module):
     Transpose to (B, C, 4, N) and DepthToSpace (CRD, torch's pixel_shuffle) to (B, C, 2h, 2w).
     """
 
-    def __init__(self, blk: METERBlock, attention: str = "reference"):
+    def __init__(self, blk: METERBlock, attention: str = "reference", exp_softmax: bool = True):
         super().__init__()
         self.tokens = attention == "tokens"
         self.conv1 = blk.conv1
@@ -220,7 +307,7 @@ class FastMETERBlock(nn.Module):
         fold_linear.weight.data.copy_(w3)
         fold_linear.bias.data.copy_(b3)
         if self.tokens:                                               # conv3 folded into the MLP
-            self.transformer = TokenTransformer(blk.transformer, then=fold_linear)
+            self.transformer = TokenTransformer(blk.transformer, then=fold_linear, exp_softmax=exp_softmax)
         else:
             self.transformer = FastTransformer(blk.transformer, attention)
             self.fold_linear = fold_linear
@@ -380,13 +467,16 @@ class FastDecoder(nn.Module):
 ATTENTION_FORMS = ("reference", "per_head", "tokens")
 
 
-def to_export_form(model: nn.Module, attention: str = "tokens", phase_tail: object = "auto") -> nn.Module:
+def to_export_form(model: nn.Module, attention: str = "tokens", phase_tail: object = "auto",
+                   exp_softmax: bool = True) -> nn.Module:
     """A copy of ``model`` (METER, or :class:`NormalizedModel` around one) whose METER blocks are
     :class:`FastMETERBlock` (transformer in the ``attention`` form, see ATTENTION_FORMS) and,
     with ``phase_tail``, whose decoder is :class:`FastDecoder`. ``"auto"``: only where the last
     up block has fewer output channels than onnxruntime's NCHWc block (XXS: 8). S and XS have
     16, and there the phase form only adds MACs (measured 1.071x -> 1.063x for S). The input
-    is not modified. Eval mode only (BN statistics are folded). Raises ValueError for an
+    is not modified. Eval mode only (BN statistics are folded). ``exp_softmax``: the "tokens"
+    attention's Softmax becomes Exp where the scores are provably bounded (TokenAttention);
+    an fp16 export turns it off (exp overflows fp16 above 11). Raises ValueError for an
     unknown ``attention`` form."""
     if attention not in ATTENTION_FORMS:
         raise ValueError("unknown attention form %r: choose one of %s" % (attention, ATTENTION_FORMS))
@@ -397,7 +487,7 @@ def to_export_form(model: nn.Module, attention: str = "tokens", phase_tail: obje
     if not isinstance(meter, METER):
         raise TypeError("to_export_form needs a METER model, got %s" % type(meter).__name__)
     with torch.no_grad():
-        meter.encoder.mvit = nn.ModuleList([FastMETERBlock(b, attention) for b in meter.encoder.mvit])
+        meter.encoder.mvit = nn.ModuleList([FastMETERBlock(b, attention, exp_softmax) for b in meter.encoder.mvit])
         if phase_tail == "auto":
             phase_tail = meter.decoder.ups_block_3.conv2d_transpose.out_channels < NCHWC_BLOCK
         if phase_tail:

@@ -22,7 +22,7 @@ from .deps import require
 # Ops the exported graph may contain at opset 13, all parsed by TensorRT 8.2's ONNX parser
 # (onnx-tensorrt 8.2-GA docs/operators.md). A test walks every exported graph against it.
 TRT82_ALLOWED_OPS = frozenset({
-    "Add", "Cast", "Concat", "Constant", "Conv", "ConvTranspose", "Div", "Gather", "Gemm", "MatMul", "Mul", "Pad",
+    "Add", "Cast", "Concat", "Constant", "Conv", "ConvTranspose", "Div", "Exp", "Gather", "Gemm", "MatMul", "Mul", "Pad",
     "Pow", "ReduceMean", "Relu", "Reshape", "Shape", "Slice", "Softmax", "Split", "Sqrt", "Squeeze", "Sub",
     "Transpose", "Unsqueeze", "Max", "Clip", "Identity", "DepthToSpace", "ReduceSum",
 })

@@ -176,6 +176,76 @@ def test_token_transformer_folds_conv3_into_the_mlp_exactly():
                                    rtol=1e-12, atol=1e-12)
 
 
+def _random_transformer(dim=16, hidden=32, heads=4, hd=8, std=0.3, seed=0):
+    from meter_edge.model import Transformer
+
+    torch.manual_seed(seed)
+    t = Transformer(dim, hidden, heads, hd).double().eval()
+    for p in t.parameters():
+        p.data.normal_(0, std)
+    return t
+
+
+def test_attention_bounds_hold_for_any_input():
+    # attention_bounds is a proof, not an estimate: no token may beat it, however large or
+    # however aligned with the weights
+    from meter_edge.export_modules import attention_bounds
+
+    t = _random_transformer()
+    (pre, _), = t.layers
+    attn, norm = pre.fn, pre.norm
+    score, value = attention_bounds(norm, attn)
+    g = torch.Generator().manual_seed(0)
+    w = attn.to_qkv.weight.detach()
+    worst = torch.linalg.svd(w[:8] * norm.weight.detach())[2][:2]         # directions q likes most
+    x = torch.cat([torch.randn(500, 16, generator=g, dtype=torch.float64) * 1e3,
+                   torch.randn(500, 16, generator=g, dtype=torch.float64) + 5.0,
+                   worst * 1e6, -worst, torch.zeros(1, 16, dtype=torch.float64)])
+    qkv = attn.to_qkv(norm(x)).reshape(-1, 3, attn.heads, attn.head_dim)
+    q, k, v = qkv.unbind(1)
+    s = torch.einsum("ihd,jhd->hij", q, k) * attn.scale
+    assert s.abs().max() <= score and v.abs().max() <= value
+    assert s.abs().max() > 0.2 * score                       # and it is not absurdly loose here
+
+
+def test_exp_attention_is_the_softmax_exactly_and_falls_back_where_unproven():
+    from meter_edge.export_modules import EXP_SCORE_LIMIT, TokenTransformer
+    from meter_edge.model import unfold_patches
+
+    t = _random_transformer()
+    then = torch.nn.Linear(16, 12).double()
+    x = torch.randn(2, 16, 6, 8, dtype=torch.float64)                    # (B, dim, 2h, 2w)
+    seq = unfold_patches(x)
+    tokens = seq.permute(0, 2, 1, 3).reshape(-1, 16)
+    with torch.no_grad():
+        want = then(t(seq)).permute(0, 2, 1, 3).reshape(-1, 12)
+        fast = TokenTransformer(t, then=then).eval()
+        assert fast.attn.exp_softmax and fast.attn.exp_form_safe(12)
+        torch.testing.assert_close(fast(tokens, 2), want, rtol=1e-12, atol=1e-12)
+        fast.attn.v_bound = 1e40                                          # sums no longer provably finite
+        assert not fast.attn.exp_form_safe(12)
+        torch.testing.assert_close(fast(tokens, 2), want, rtol=1e-12, atol=1e-12)
+        big = _random_transformer(std=3.0)                                # scores may reach e^64: Softmax
+        slow = TokenTransformer(big, then=then).eval()
+        assert slow.attn.score_bound > EXP_SCORE_LIMIT and not slow.attn.exp_softmax
+        torch.testing.assert_close(slow(tokens, 2), then(big(seq)).permute(0, 2, 1, 3).reshape(-1, 12),
+                                   rtol=1e-12, atol=1e-12)
+        off = TokenTransformer(t, then=then, exp_softmax=False).eval()
+        assert not off.attn.exp_softmax
+        torch.testing.assert_close(off(tokens, 2), want, rtol=1e-12, atol=1e-12)
+
+
+def test_official_checkpoints_get_the_exp_attention():
+    from meter_edge.export_modules import EXP_SCORE_LIMIT, to_export_form
+    from meter_edge.model import create_model
+
+    for path in (NYU_XXS, NYU_XXS.parent / "build_model_best_kitti_xxs"):
+        fast = to_export_form(create_model("xxs", weights=str(path)))
+        bounds = [b.transformer.attn.score_bound for b in fast.encoder.mvit]
+        assert all(b.transformer.attn.exp_softmax for b in fast.encoder.mvit)
+        assert max(bounds) < EXP_SCORE_LIMIT                              # 31.8 .. 54.2 for these two
+
+
 def test_phase_tail_only_where_it_pays_and_exact_where_forced():
     from meter_edge.export_modules import to_export_form
     from meter_edge.model import create_model
@@ -257,7 +327,9 @@ def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported)
     assert opt.ops.get("Concat", 0) == 0 and plain.ops["Concat"] == 6
     # the phase-layout tail: its ConvTranspose, crop and Pad are gone, one DepthToSpace at the end
     assert plain.ops["ConvTranspose"] == 3 and opt.ops["ConvTranspose"] == 2
-    assert opt.ops["DepthToSpace"] == 1 and "Pad" not in opt.ops and "Slice" not in opt.ops
+    assert opt.ops["DepthToSpace"] == 1 and "Pad" not in opt.ops
+    # attention as Exp (scores provably bounded): no Softmax; one Slice per block (its denominators)
+    assert "Softmax" not in opt.ops and opt.ops["Exp"] == 3 and opt.ops["Slice"] == 3
     m = onnx.load(str(opt.path))
     assert m.graph.node[-1].op_type == "DepthToSpace" and m.graph.node[-1].output[0] == "depth"
     def perms(path):
@@ -271,13 +343,17 @@ def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported)
     # onnxruntime's NCHWc reorders) and one row-moving Transpose each way; nothing 6-D
     assert perms(opt.path).count([0, 2, 3, 1]) == 3 and perms(opt.path).count([0, 3, 1, 2]) == 3
     assert all(len(p) <= 5 for p in perms(opt.path))
-    assert opt.ops["Gemm"] == 12                              # 2-D token Linears (MLP, to_out, conv3)
+    # 2-D token Linears, 5 per block: v (with its ones row), to_out (+ residual), MLP in, and conv3
+    # folded into the MLP's out (two Gemms); q and k have no bias and stay MatMul
+    assert opt.ops["Gemm"] == 15
+    # no residual Add left in the transformers (only the decomposed LayerNorms' own Adds)
+    assert not [n.name for n in m.graph.node if n.op_type == "Add" and "transformer" in n.name and "norm" not in n.name]
 
 
 def test_large_attention_is_chunked_in_the_export(tmp_path):
     r = export_onnx("xxs", output=tmp_path / "c.onnx", weights=str(NYU_XXS), input_size=(192, 256), gate=False)
     # block 1 (192 tokens per offset): 4 chunks; blocks 2 and 3 fit the cache in one piece
-    assert r.ops["Softmax"] == 4 + 1 + 1 and r.ops["Concat"] == 1
+    assert r.ops["Exp"] == 4 + 1 + 1 and r.ops["Concat"] == 1 and "Softmax" not in r.ops
 
 
 def _precision_of(model, op_type):
