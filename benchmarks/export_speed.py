@@ -65,8 +65,8 @@ def main(argv=None) -> int:
         so.inter_op_num_threads = 1
         return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
-    # What the parts contribute: the same export without the phase-layout decoder tail, and with
-    # the previous (B, 4, N, dim) reference attention form.
+    # What the parts contribute: the same export without the phase-layout decoder tail, with
+    # Softmax instead of the Exp attention, and with the older (B, 4, N, dim) reference form.
     import onnx
 
     from meter_edge.export_modules import to_export_form
@@ -77,6 +77,7 @@ def main(argv=None) -> int:
     model = create_model(args.variant, weights=str(weights) if "weights" in kw else None)
     paths = {"plain": plain.path, "optimized": fast.path}
     for name, form in (("optimized_no_phase_tail", dict(phase_tail=False)),
+                       ("optimized_softmax_attention", dict(exp_softmax=False)),
                        ("optimized_reference_attention", dict(attention="reference"))):
         path = tmp / ("%s.onnx" % name)
         torch_export(to_export_form(model, **form), size, path)

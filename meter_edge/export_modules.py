@@ -26,6 +26,7 @@ Measured alternatives that lost are in benchmarks/export_speed.md.
 Everything is exact in real arithmetic. In float32 the sums run in another order, so results
 differ by rounding only; the gate measures it. Torch side (host only).
 """
+import copy
 import math
 from typing import Optional, Tuple
 
@@ -141,6 +142,44 @@ def attention_bounds(norm: nn.LayerNorm, attn) -> Tuple[float, float]:
     return score, value
 
 
+# fold_layernorm_bias is used only where the folded weights stay well conditioned: float32
+# rounding of the LayerNorm output is amplified by at most this factor in the folded constant.
+LN_FOLD_MAX_CONDITION = 16.0
+
+
+def fold_layernorm_bias(norm: nn.LayerNorm, linears) -> Optional[nn.LayerNorm]:
+    """Move the biases of the Linears that read ``norm``'s output into their weights.
+
+    LayerNorm's output y = gamma * u + beta has sum_i y_i / gamma_i = sum_i beta_i / gamma_i
+    for every input (u has zero mean). With beta' = beta + t * gamma, t chosen so that this
+    constant becomes dim, a Linear's W y + b = W y' + k (k = b - t W gamma) and k = k (1 /
+    gamma)^T y' / dim, so the Linear is y' -> (W + k (1 / gamma)^T / dim) y', with no bias
+    (onnxruntime's Gemm spends about 15 % of its time on a bias broadcast). Exact in real
+    arithmetic; the ``linears`` (nn.Linear, edited in place, their bias removed) must be
+    ``norm``'s only readers. Returns the new LayerNorm, or None (nothing changed) where some
+    gamma is 0 or the condition 1 + mean_i |beta'_i / gamma_i| exceeds LN_FOLD_MAX_CONDITION."""
+    if norm.weight is None or norm.bias is None:
+        return None
+    g, beta = norm.weight.detach().double(), norm.bias.detach().double()
+    d = g.numel()
+    if bool((g == 0).any()):
+        return None
+    t = 1.0 - float((beta / g).sum()) / d
+    shifted = beta + t * g
+    if 1.0 + float((shifted / g).abs().mean()) > LN_FOLD_MAX_CONDITION:
+        return None
+    new = nn.LayerNorm(d, eps=norm.eps, dtype=norm.weight.dtype)
+    new.weight.data.copy_(norm.weight.detach())
+    new.bias.data.copy_(shifted)
+    for lin in linears:
+        w = lin.weight.detach().double()
+        b = lin.bias.detach().double() if lin.bias is not None else torch.zeros(w.shape[0], dtype=torch.float64)
+        k = b - t * (w @ g)
+        lin.weight.data.copy_(w + torch.outer(k, 1.0 / g) / d)
+        lin.bias = None
+    return new
+
+
 def _chunked(fn, chunks: int, q, k, v):
     """fn(q, k, v) over ``chunks`` equal chunks of axis 1 (patch offsets), concatenated; no
     Split or Concat when chunks is 1."""
@@ -243,7 +282,8 @@ class TokenTransformer(nn.Module):
     Gemms (the first one's result is the second one's C input) with a hidden -> C weight
     instead of hidden -> dim (METER: C < dim) and no Add."""
 
-    def __init__(self, t: Transformer, then: Optional[nn.Linear] = None, exp_softmax: bool = True):
+    def __init__(self, t: Transformer, then: Optional[nn.Linear] = None, exp_softmax: bool = True,
+                 fold_ln_bias: bool = True):
         super().__init__()
         (attn_pre, ff_pre), = t.layers
         self.norm1 = attn_pre.norm
@@ -253,13 +293,19 @@ class TokenTransformer(nn.Module):
         if not self.folded:
             self.ff = ff_pre.fn
         else:
-            self.ff_in, ff_out = ff_pre.fn.net[0], ff_pre.fn.net[3]         # ff_in: dim -> hidden, then ReLU
+            ff_out = ff_pre.fn.net[3]
+            self.ff_in = copy.deepcopy(ff_pre.fn.net[0])                 # dim -> hidden, then ReLU
             w3, b3 = then.weight.detach(), then.bias.detach()
             self.skip_then = nn.Linear(w3.shape[1], w3.shape[0], dtype=w3.dtype)  # W3 x2 + W3 b2 + b3
             self.skip_then.weight.data.copy_(w3)
             self.skip_then.bias.data.copy_(b3 + w3 @ ff_out.bias.detach())
             self.hidden_then = nn.Parameter((w3 @ ff_out.weight.detach()).t().contiguous(),
                                             requires_grad=False)          # (hidden, C)
+        if fold_ln_bias:                                                  # bias-free q/k/v and MLP-in
+            a = self.attn
+            self.norm1 = fold_layernorm_bias(self.norm1, [a.to_q, a.to_k, a.to_v]) or self.norm1
+            if self.folded:
+                self.norm2 = fold_layernorm_bias(self.norm2, [self.ff_in]) or self.norm2
 
     def forward(self, x, b: int):                                     # (B*N*4, dim)
         x = self.attn(self.norm1(x), b, residual=x)
@@ -279,7 +325,8 @@ class FastMETERBlock(nn.Module):
     Transpose to (B, C, 4, N) and DepthToSpace (CRD, torch's pixel_shuffle) to (B, C, 2h, 2w).
     """
 
-    def __init__(self, blk: METERBlock, attention: str = "reference", exp_softmax: bool = True):
+    def __init__(self, blk: METERBlock, attention: str = "reference", exp_softmax: bool = True,
+                 fold_ln_bias: bool = True):
         super().__init__()
         self.tokens = attention == "tokens"
         self.conv1 = blk.conv1
@@ -307,7 +354,8 @@ class FastMETERBlock(nn.Module):
         fold_linear.weight.data.copy_(w3)
         fold_linear.bias.data.copy_(b3)
         if self.tokens:                                               # conv3 folded into the MLP
-            self.transformer = TokenTransformer(blk.transformer, then=fold_linear, exp_softmax=exp_softmax)
+            self.transformer = TokenTransformer(blk.transformer, then=fold_linear, exp_softmax=exp_softmax,
+                                                fold_ln_bias=fold_ln_bias)
         else:
             self.transformer = FastTransformer(blk.transformer, attention)
             self.fold_linear = fold_linear
@@ -468,7 +516,7 @@ ATTENTION_FORMS = ("reference", "per_head", "tokens")
 
 
 def to_export_form(model: nn.Module, attention: str = "tokens", phase_tail: object = "auto",
-                   exp_softmax: bool = True) -> nn.Module:
+                   exp_softmax: bool = True, fold_ln_bias: bool = True) -> nn.Module:
     """A copy of ``model`` (METER, or :class:`NormalizedModel` around one) whose METER blocks are
     :class:`FastMETERBlock` (transformer in the ``attention`` form, see ATTENTION_FORMS) and,
     with ``phase_tail``, whose decoder is :class:`FastDecoder`. ``"auto"``: only where the last
@@ -476,18 +524,19 @@ def to_export_form(model: nn.Module, attention: str = "tokens", phase_tail: obje
     16, and there the phase form only adds MACs (measured 1.071x -> 1.063x for S). The input
     is not modified. Eval mode only (BN statistics are folded). ``exp_softmax``: the "tokens"
     attention's Softmax becomes Exp where the scores are provably bounded (TokenAttention);
-    an fp16 export turns it off (exp overflows fp16 above 11). Raises ValueError for an
-    unknown ``attention`` form."""
+    an fp16 export turns it off (exp overflows fp16 above 11). ``fold_ln_bias``: the "tokens"
+    form's LayerNorms absorb the biases of the Linears after them (:func:`fold_layernorm_bias`);
+    an fp16 export turns it off too (it relies on float32 rounding of the LayerNorm output).
+    Raises ValueError for an unknown ``attention`` form."""
     if attention not in ATTENTION_FORMS:
         raise ValueError("unknown attention form %r: choose one of %s" % (attention, ATTENTION_FORMS))
-    import copy
-
     m = copy.deepcopy(model).eval()
     meter = m.model if isinstance(m, NormalizedModel) else m
     if not isinstance(meter, METER):
         raise TypeError("to_export_form needs a METER model, got %s" % type(meter).__name__)
     with torch.no_grad():
-        meter.encoder.mvit = nn.ModuleList([FastMETERBlock(b, attention, exp_softmax) for b in meter.encoder.mvit])
+        meter.encoder.mvit = nn.ModuleList([FastMETERBlock(b, attention, exp_softmax, fold_ln_bias)
+                                            for b in meter.encoder.mvit])
         if phase_tail == "auto":
             phase_tail = meter.decoder.ups_block_3.conv2d_transpose.out_channels < NCHWC_BLOCK
         if phase_tail:

@@ -9,6 +9,8 @@
   is exactly ConvTranspose(k3, s2, pads 0) cropped by one row/column at the start (a Slice):
   the full output has 2h+1 rows, the padded one keeps rows 1..2h. Some execution providers
   mishandle output_padding; Slice and a padding-free ConvTranspose parse everywhere.
+* :func:`fuse_pad_into_conv`: a constant-zero spatial Pad in front of a Conv goes into its pads.
+* :func:`matmul_relu_to_gemm`: a 2-D MatMul by a constant, then Relu, as Gemm (fusable Relu).
 * :func:`convert_to_fp16`: fp16 weights and activations with float32 graph inputs/outputs
   (Casts inserted), keeping LayerNorm's ReduceMean/Sub/Pow/Sqrt/Div chain and Softmax in fp32
   unless asked otherwise (fp16 LayerNorm after attention can overflow, jetson.md 6.3).
@@ -236,11 +238,37 @@ def remove_unused_initializers(model) -> int:
     return len(dead)
 
 
+def matmul_relu_to_gemm(model) -> int:
+    """A 2-D MatMul by a constant 2-D matrix whose only consumer is a Relu becomes a Gemm without
+    C: the same product, but onnxruntime fuses Gemm + Relu (FusedGemm) and not MatMul + Relu.
+    In METER this is the MLP's first Linear once export_modules.fold_layernorm_bias has moved
+    its bias into the LayerNorm (a bias-free Linear exports as MatMul). Returns the count."""
+    onnx = require("onnx", "optimizing ONNX graphs")
+    from onnx import helper
+
+    g = model.graph
+    inferred = onnx.shape_inference.infer_shapes(model)
+    rank = {vi.name: len(vi.type.tensor_type.shape.dim)
+            for vi in list(inferred.graph.value_info) + list(inferred.graph.input)}
+    inits = _initializers(g)
+    cons = _consumers(g)
+    outputs = _graph_outputs(g)
+    done = 0
+    for i, n in enumerate(g.node):
+        if n.op_type != "MatMul" or n.input[1] not in inits or len(inits[n.input[1]].dims) != 2:
+            continue
+        users = cons.get(n.output[0], [])
+        if rank.get(n.input[0]) == 2 and n.output[0] not in outputs and [u.op_type for u in users] == ["Relu"]:
+            g.node[i].CopyFrom(helper.make_node("Gemm", list(n.input), list(n.output), name=n.name + "_gemm"))
+            done += 1
+    return done
+
+
 # onnxruntime's NCHWc block on AVX-512 (channels are padded to it); see split_concat_convs.
 NCHWC_BLOCK = 16
 
 DEFAULT_PASSES = ("fold_conv_pairs", "split_concat_convs", "conv_transpose_output_padding",
-                  "fuse_pad_into_conv")
+                  "fuse_pad_into_conv", "matmul_relu_to_gemm")
 
 
 def optimize_graph(model, passes: Sequence[str] = DEFAULT_PASSES):
@@ -250,7 +278,8 @@ def optimize_graph(model, passes: Sequence[str] = DEFAULT_PASSES):
     table = {"fold_conv_pairs": fold_conv_pairs,
              "split_concat_convs": lambda m: split_concat_convs(m, channel_multiple=NCHWC_BLOCK),
              "conv_transpose_output_padding": rewrite_conv_transpose_output_padding,
-             "fuse_pad_into_conv": fuse_pad_into_conv}
+             "fuse_pad_into_conv": fuse_pad_into_conv,
+             "matmul_relu_to_gemm": matmul_relu_to_gemm}
     for name in passes:
         table[name](model)
     del model.graph.value_info[:]

@@ -296,7 +296,8 @@ def export_onnx(variant: str, *, dataset: str = "nyu", weights: Any = None, rand
         if optimize:
             from .export_modules import to_export_form
 
-            traced = to_export_form(reference, exp_softmax=not fp16)   # fp16 keeps Softmax (fp32)
+            # fp16: Softmax (kept fp32) and the LayerNorm biases stay (both folds need float32)
+            traced = to_export_form(reference, exp_softmax=not fp16, fold_ln_bias=not fp16)
         else:
             traced = reference
         torch_export(traced, size, tmp, opset=opset, dynamic_batch=dynamic_batch)
