@@ -9,9 +9,13 @@ builds, from a loaded METER, modules that compute the same function with a bette
     NCHW -> NHWC permute, which onnxruntime folds into its NCHWc reorder, plus one Transpose
     that moves whole 2*dim rows. There is no 6-D permute. The fold is the same in reverse.
   * The Linears run on 2-D tokens, so they export as Gemm, which fuses the MLP's ReLU.
-  * LayerNorm stays fusable.
-  * q, k and v are three MatMuls: no Split/Squeeze, k comes out transposed, and the scale is
-    in the q weights.
+  * LayerNorm stays fusable, and absorbs the biases of the Linears after it
+    (:func:`fold_layernorm_bias`): q, k, v and the MLP's first Linear have no bias.
+  * q, k and v are three MatMuls: no Split/Squeeze, and the scale is in the q weights.
+  * Softmax becomes Exp where :func:`attention_bounds` proves every score small enough for
+    float32 (all official checkpoints): scores are computed transposed, a ones row in v gives
+    the denominators, and the normalized ones row carries to_out's bias; the residual Add is
+    the to_out Gemm's C (:class:`TokenAttention`).
   * conv3 (1x1, BN) is folded with the MLP's second Linear and its residual Add into two
     Gemms (:class:`TokenTransformer` ``then``).
   * Large attention scores are computed in L2-sized chunks.
@@ -24,7 +28,8 @@ builds, from a loaded METER, modules that compute the same function with a bette
 Measured alternatives that lost are in benchmarks/export_speed.md.
 
 Everything is exact in real arithmetic. In float32 the sums run in another order, so results
-differ by rounding only; the gate measures it. Torch side (host only).
+differ by rounding only; the gate measures it. The two float32-only rewrites (Exp attention,
+LayerNorm bias fold) are off for fp16 exports. Torch side (host only).
 """
 import copy
 import math

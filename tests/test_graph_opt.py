@@ -235,6 +235,77 @@ def test_exp_attention_is_the_softmax_exactly_and_falls_back_where_unproven():
         torch.testing.assert_close(off(tokens, 2), want, rtol=1e-12, atol=1e-12)
 
 
+def test_layernorm_absorbs_the_biases_of_the_linears_after_it_exactly():
+    from meter_edge.export_modules import LN_FOLD_MAX_CONDITION, fold_layernorm_bias
+
+    g = torch.Generator().manual_seed(0)
+    norm = torch.nn.LayerNorm(16).double()
+    norm.weight.data = 0.5 + torch.rand(16, generator=g, dtype=torch.float64)    # gamma in [0.5, 1.5)
+    norm.bias.data = torch.randn(16, generator=g, dtype=torch.float64)
+    lins = [torch.nn.Linear(16, n).double() for n in (8, 24)]
+    x = torch.cat([torch.randn(64, 16, generator=g, dtype=torch.float64),
+                   torch.randn(64, 16, generator=g, dtype=torch.float64) * 100 + 7])
+    with torch.no_grad():
+        want = [lin(norm(x)) for lin in lins]
+        new = fold_layernorm_bias(norm, lins)
+        assert new is not None and all(lin.bias is None for lin in lins)
+        for lin, w in zip(lins, want):
+            torch.testing.assert_close(lin(new(x)), w, rtol=1e-10, atol=1e-10)
+        # the constant it relies on: sum_i y_i / gamma_i = dim for every token
+        torch.testing.assert_close((new(x) / new.weight).sum(-1), torch.full((128,), 16.0, dtype=torch.float64))
+        # refused, nothing changed: a zero gamma, or a fold that would amplify rounding too much
+        for weight, bias in ((torch.cat([torch.zeros(1), torch.ones(15)]), torch.zeros(16)),
+                             (torch.full((16,), 0.01), torch.linspace(-1, 1, 16) * LN_FOLD_MAX_CONDITION)):
+            bad = torch.nn.LayerNorm(16).double()
+            bad.weight.data, bad.bias.data = weight.double(), bias.double()
+            lin = torch.nn.Linear(16, 4).double()
+            before = lin.weight.detach().clone()
+            assert fold_layernorm_bias(bad, [lin]) is None
+            assert lin.bias is not None and torch.equal(lin.weight, before)
+
+
+def test_token_transformer_with_folded_layernorm_biases_is_exact():
+    from meter_edge.export_modules import TokenTransformer
+    from meter_edge.model import unfold_patches
+
+    t = _random_transformer()
+    for norm in (t.layers[0][0].norm, t.layers[0][1].norm):                 # well conditioned gammas
+        norm.weight.data = norm.weight.data.abs() + 0.5
+    then = torch.nn.Linear(16, 12).double()
+    seq = unfold_patches(torch.randn(2, 16, 6, 8, dtype=torch.float64))
+    tokens = seq.permute(0, 2, 1, 3).reshape(-1, 16)
+    with torch.no_grad():
+        fast = TokenTransformer(t, then=then).eval()
+        assert fast.attn.to_q.bias is None and fast.attn.to_v.bias is None and fast.ff_in.bias is None
+        assert fast.norm1 is not t.layers[0][0].norm and t.layers[0][1].fn.net[0].bias is not None  # t untouched
+        torch.testing.assert_close(fast(tokens, 2), then(t(seq)).permute(0, 2, 1, 3).reshape(-1, 12),
+                                   rtol=1e-12, atol=1e-12)
+
+
+def test_matmul_then_relu_becomes_a_fusable_gemm():
+    import onnxruntime as ort
+
+    rng = np.random.default_rng(0)
+    w = numpy_helper.from_array(rng.standard_normal((8, 6)).astype(np.float32), "w")
+    w3 = numpy_helper.from_array(rng.standard_normal((6, 6)).astype(np.float32), "w3")
+    nodes = [helper.make_node("MatMul", ["x", "w"], ["a"]), helper.make_node("Relu", ["a"], ["r"]),      # converted
+             helper.make_node("MatMul", ["r", "w3"], ["b"]),                                              # no Relu after
+             helper.make_node("Reshape", ["b", "s"], ["b3"]), helper.make_node("MatMul", ["b3", "w3"], ["c"]),
+             helper.make_node("Relu", ["c"], ["y"])]                                                      # 3-D: kept
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [4, 8])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [2, 2, 6])],
+                              [w, w3, numpy_helper.from_array(np.array([2, 2, 6], np.int64), "s")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    x = rng.standard_normal((4, 8)).astype(np.float32)
+    run = lambda m: ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+    want = run(model)
+    assert graph_opt.matmul_relu_to_gemm(model) == 1
+    assert [n.op_type for n in model.graph.node] == ["Gemm", "Relu", "MatMul", "Reshape", "MatMul", "Relu"]
+    assert len(model.graph.node[0].input) == 2                               # no C
+    onnx.checker.check_model(model, full_check=True)
+    np.testing.assert_allclose(run(model), want, rtol=1e-6, atol=1e-6)
+
+
 def test_official_checkpoints_get_the_exp_attention():
     from meter_edge.export_modules import EXP_SCORE_LIMIT, to_export_form
     from meter_edge.model import create_model
@@ -244,6 +315,9 @@ def test_official_checkpoints_get_the_exp_attention():
         bounds = [b.transformer.attn.score_bound for b in fast.encoder.mvit]
         assert all(b.transformer.attn.exp_softmax for b in fast.encoder.mvit)
         assert max(bounds) < EXP_SCORE_LIMIT                              # 31.8 .. 54.2 for these two
+        # and every LayerNorm takes its Linears' biases (all gammas of these two are >= 0.12)
+        assert all(b.transformer.attn.to_v.bias is None and b.transformer.ff_in.bias is None
+                   for b in fast.encoder.mvit)
 
 
 def test_phase_tail_only_where_it_pays_and_exact_where_forced():
@@ -343,9 +417,12 @@ def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported)
     # onnxruntime's NCHWc reorders) and one row-moving Transpose each way; nothing 6-D
     assert perms(opt.path).count([0, 2, 3, 1]) == 3 and perms(opt.path).count([0, 3, 1, 2]) == 3
     assert all(len(p) <= 5 for p in perms(opt.path))
-    # 2-D token Linears, 5 per block: v (with its ones row), to_out (+ residual), MLP in, and conv3
-    # folded into the MLP's out (two Gemms); q and k have no bias and stay MatMul
-    assert opt.ops["Gemm"] == 15
+    # 2-D token Linears as Gemm, 4 per block: to_out (+ residual as C), the MLP's first Linear (no
+    # C: its bias is folded into the LayerNorm; a Gemm so that onnxruntime fuses its ReLU), and
+    # conv3 folded into the MLP's second (two Gemms). q, k and v (bias folded too) are MatMuls.
+    gemms = [n for n in m.graph.node if n.op_type == "Gemm"]
+    assert len(gemms) == 12 and sum(len(n.input) == 2 for n in gemms) == 3
+    assert opt.ops["MatMul"] == 3 * 3 + 3 * 2                 # q, k, v + QK^T and AV per block (1 chunk)
     # no residual Add left in the transformers (only the decomposed LayerNorms' own Adds)
     assert not [n.name for n in m.graph.node if n.op_type == "Add" and "transformer" in n.name and "norm" not in n.name]
 
