@@ -203,9 +203,8 @@ class TokenAttention(nn.Module):
     With ``norm`` (the LayerNorm in front) and ``exp_softmax``, where :func:`attention_bounds`
     proves the scores small enough (EXP_SCORE_LIMIT, EXP_SUM_LIMIT), softmax(s) @ v becomes
     num / den of (v | 1)^T @ exp(s^T): scores are computed transposed (keys x queries, from k
-    and q^T), Exp replaces Softmax (no max pass, no normalizing pass), and the ones row that
-    to_v appends to each head (zero weights, bias 1) makes the same MatMul produce the
-    denominators. q^T, (v | 1)^T and the output go through single-axis permutes, which
+    and q^T), Exp replaces Softmax (no max pass, no normalizing pass), and a row of ones padded
+    onto each head's v^T makes the same MatMul produce the denominators. q^T, (v | 1)^T and the output go through single-axis permutes, which
     onnxruntime runs as 2-D transposes. Otherwise k comes out transposed and Softmax stays."""
 
     def __init__(self, attn, norm: Optional[nn.LayerNorm] = None, exp_softmax: bool = True):
@@ -216,21 +215,12 @@ class TokenAttention(nn.Module):
         dim = w.shape[1]
         self.to_q = nn.Linear(dim, inner, bias=False, dtype=w.dtype)
         self.to_k = nn.Linear(dim, inner, bias=False, dtype=w.dtype)
+        self.to_v = nn.Linear(dim, inner, bias=False, dtype=w.dtype)
         self.to_q.weight.data.copy_(w[:inner] * attn.scale)
         self.to_k.weight.data.copy_(w[inner:2 * inner])
+        self.to_v.weight.data.copy_(w[2 * inner:])
         self.score_bound, self.v_bound = attention_bounds(norm, attn) if norm is not None else (math.inf, math.inf)
         self.exp_softmax = exp_softmax and self.score_bound <= EXP_SCORE_LIMIT
-        if self.exp_softmax:                                              # v of each head, then a 1
-            self.to_v = nn.Linear(dim, hs * (hd + 1), bias=True, dtype=w.dtype)
-            wv = torch.zeros(hs, hd + 1, dim, dtype=w.dtype)
-            wv[:, :hd] = w[2 * inner:].reshape(hs, hd, dim)
-            bv = torch.zeros(hs, hd + 1, dtype=w.dtype)
-            bv[:, hd] = 1
-            self.to_v.weight.data.copy_(wv.reshape(-1, dim))
-            self.to_v.bias.data.copy_(bv.reshape(-1))
-        else:
-            self.to_v = nn.Linear(dim, inner, bias=False, dtype=w.dtype)
-            self.to_v.weight.data.copy_(w[2 * inner:])
         self.to_out = attn.to_out[0]
         if self.exp_softmax:
             # (o_h | 1) per head -> dim: to_out's weight, and its bias on head 0's ones row
@@ -254,7 +244,8 @@ class TokenAttention(nn.Module):
         if self.exp_form_safe(n):
             qt = self.to_q(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)     # (B, 4, heads, hd, N)
             k = self.to_k(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)      # (B, 4, heads, N, hd)
-            vt = self.to_v(x).reshape(b, n, p, hs, hd + 1).permute(0, 2, 3, 4, 1)  # (B, 4, heads, hd+1, N)
+            vt = self.to_v(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)     # (B, 4, heads, hd, N)
+            vt = F.pad(vt, (0, 0, 0, 1), value=1.0)                               # + a row of ones
             o = _chunked(lambda qc, kc, vc: torch.matmul(vc, torch.exp(torch.matmul(kc, qc))), c, qt, k, vt)
             # rows 0..hd-1: numerators, row hd: the denominator. Dividing all rows keeps a row
             # of exact ones (den / den), which carries to_out's bias through its weight.
@@ -264,12 +255,9 @@ class TokenAttention(nn.Module):
             return torch.addmm(residual, o, self.out_ones)                  # one Gemm: C = residual
         q = self.to_q(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
         k = self.to_k(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)  # (B, 4, heads, hd, N)
-        v = self.to_v(x)
-        if self.exp_softmax:                                              # bounds hold, N too large
-            v = v.reshape(-1, hs, hd + 1)[:, :, :hd]
         # 5-D permutes: measured 3x faster in onnxruntime than the same data movement written
         # as a 4-D (B, N, 4*heads, hd) -> (B, 4*heads, N, hd) permute.
-        v = v.reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)            # (B, 4, heads, N, hd)
+        v = self.to_v(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
         o = _chunked(lambda qc, kc, vc: torch.matmul(torch.softmax(torch.matmul(qc, kc), dim=-1), vc), c, q, k, v)
         o = self.to_out(o.permute(0, 3, 1, 2, 4).reshape(b * n * p, hs * hd))
         return o if residual is None else o + residual

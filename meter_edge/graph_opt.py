@@ -10,6 +10,7 @@
   the full output has 2h+1 rows, the padded one keeps rows 1..2h. Some execution providers
   mishandle output_padding; Slice and a padding-free ConvTranspose parse everywhere.
 * :func:`fuse_pad_into_conv`: a constant-zero spatial Pad in front of a Conv goes into its pads.
+* :func:`constant_pad_amounts`: the other Pads get their computed amounts as an initializer.
 * :func:`matmul_relu_to_gemm`: a 2-D MatMul by a constant, then Relu, as Gemm (fusable Relu).
 * :func:`convert_to_fp16`: fp16 weights and activations with float32 graph inputs/outputs
   (Casts inserted), keeping LayerNorm's ReduceMean/Sub/Pow/Sqrt/Div chain and Softmax in fp32
@@ -216,6 +217,29 @@ def fuse_pad_into_conv(model) -> int:
     return count
 
 
+def constant_pad_amounts(model) -> int:
+    """A Pad whose amounts the exporter computes from constants (torch's F.pad emits a
+    ConstantOfShape/Concat/Slice/Transpose/Cast chain) gets them as one int64 initializer, and
+    the chain goes. Returns the count (model edited in place)."""
+    from onnx import numpy_helper
+
+    g = model.graph
+    count = 0
+    for pad in g.node:
+        if pad.op_type != "Pad" or len(pad.input) < 2 or pad.input[1] in _initializers(g):
+            continue
+        amounts = _constant_value(g, pad.input[1], model.opset_import)
+        if amounts is None:
+            continue
+        name = pad.name + "_pads"
+        g.initializer.append(numpy_helper.from_array(amounts.astype(np.int64).reshape(-1), name))
+        pad.input[1] = name
+        count += 1
+    _remove_dead_nodes(g)
+    remove_unused_initializers(model)
+    return count
+
+
 def _remove_dead_nodes(graph) -> int:
     """Drop nodes none of whose outputs is used (the constant chains a fused Pad leaves)."""
     removed = 0
@@ -268,7 +292,7 @@ def matmul_relu_to_gemm(model) -> int:
 NCHWC_BLOCK = 16
 
 DEFAULT_PASSES = ("fold_conv_pairs", "split_concat_convs", "conv_transpose_output_padding",
-                  "fuse_pad_into_conv", "matmul_relu_to_gemm")
+                  "fuse_pad_into_conv", "constant_pad_amounts", "matmul_relu_to_gemm")
 
 
 def optimize_graph(model, passes: Sequence[str] = DEFAULT_PASSES):
@@ -279,6 +303,7 @@ def optimize_graph(model, passes: Sequence[str] = DEFAULT_PASSES):
              "split_concat_convs": lambda m: split_concat_convs(m, channel_multiple=NCHWC_BLOCK),
              "conv_transpose_output_padding": rewrite_conv_transpose_output_padding,
              "fuse_pad_into_conv": fuse_pad_into_conv,
+             "constant_pad_amounts": constant_pad_amounts,
              "matmul_relu_to_gemm": matmul_relu_to_gemm}
     for name in passes:
         table[name](model)

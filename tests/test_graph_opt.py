@@ -401,9 +401,14 @@ def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported)
     assert opt.ops.get("Concat", 0) == 0 and plain.ops["Concat"] == 6
     # the phase-layout tail: its ConvTranspose, crop and Pad are gone, one DepthToSpace at the end
     assert plain.ops["ConvTranspose"] == 3 and opt.ops["ConvTranspose"] == 2
-    assert opt.ops["DepthToSpace"] == 1 and "Pad" not in opt.ops
-    # attention as Exp (scores provably bounded): no Softmax; one Slice per block (its denominators)
-    assert "Softmax" not in opt.ops and opt.ops["Exp"] == 3 and opt.ops["Slice"] == 3
+    assert opt.ops["DepthToSpace"] == 1
+    # attention as Exp (scores provably bounded): no Softmax; per block one Pad (the ones row of
+    # v^T, its amounts an initializer) and one Slice (the denominators)
+    assert "Softmax" not in opt.ops and opt.ops["Exp"] == 3 and opt.ops["Slice"] == 3 and opt.ops["Pad"] == 3
+    g = onnx.load(str(opt.path)).graph
+    inits = {t.name: numpy_helper.to_array(t) for t in g.initializer}
+    for pad in (n for n in g.node if n.op_type == "Pad"):
+        assert "attn" in pad.name and list(inits[pad.input[1]]) == [0, 0, 0, 0, 0, 0, 0, 0, 1, 0]
     m = onnx.load(str(opt.path))
     assert m.graph.node[-1].op_type == "DepthToSpace" and m.graph.node[-1].output[0] == "depth"
     def perms(path):
