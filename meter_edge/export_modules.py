@@ -241,7 +241,10 @@ class TokenAttention(nn.Module):
         n = x.shape[0] // (b * p)
         hs, hd = self.heads, self.head_dim
         c = attention_chunks(p, n, ATTENTION_CHUNK_BYTES // hs)          # chunks of patch offsets
-        if self.exp_form_safe(n):
+        # The Exp form's attn @ v packs the transposed scores (its B operand); that pays only
+        # while a chunk's scores stay in cache (KITTI's 192x636: block 1 has 3.7 MB chunks and
+        # measured 1.21x with Softmax vs 1.18x with Exp; benchmarks/export_speed.md).
+        if self.exp_form_safe(n) and p // c * hs * n * n * 4 <= ATTENTION_CHUNK_BYTES:
             qt = self.to_q(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)     # (B, 4, heads, hd, N)
             k = self.to_k(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)      # (B, 4, heads, N, hd)
             vt = self.to_v(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)     # (B, 4, heads, hd, N)

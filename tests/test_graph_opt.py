@@ -438,6 +438,17 @@ def test_large_attention_is_chunked_in_the_export(tmp_path):
     assert r.ops["Exp"] == 4 + 1 + 1 and r.ops["Concat"] == 1 and "Softmax" not in r.ops
 
 
+def test_attention_keeps_softmax_where_a_chunk_outgrows_the_cache(tmp_path, monkeypatch):
+    # the Exp form only where a chunk's scores fit ATTENTION_CHUNK_BYTES (at KITTI's 192x636 block
+    # 1 does not); shrink the limit so that block 1 of a 64x64 export (16 tokens) is over it
+    from meter_edge import export_modules
+
+    monkeypatch.setattr(export_modules, "ATTENTION_CHUNK_BYTES", 2048)
+    r = export_onnx("xxs", output=tmp_path / "s.onnx", weights=str(NYU_XXS), input_size=(64, 64))
+    assert r.gate.passed
+    assert r.ops["Softmax"] == 4 and r.ops["Exp"] == 2                  # block 1 in 4 chunks; 2 and 3 Exp
+
+
 def _precision_of(model, op_type):
     """Element types feeding the first input of each ``op_type`` node (via value_info/initializers)."""
     m = onnx.shape_inference.infer_shapes(model)
