@@ -12,6 +12,7 @@
 * :func:`fuse_pad_into_conv`: a constant-zero spatial Pad in front of a Conv goes into its pads.
 * :func:`constant_pad_amounts`: the other Pads get their computed amounts as an initializer.
 * :func:`matmul_relu_to_gemm`: a 2-D MatMul by a constant, then Relu, as Gemm (fusable Relu).
+* :func:`schedule_before_inplace_adds`: node order only, so that residual Adds can run in place.
 * :func:`convert_to_fp16`: fp16 weights and activations with float32 graph inputs/outputs
   (Casts inserted), keeping LayerNorm's ReduceMean/Sub/Pow/Sqrt/Div chain and Softmax in fp32
   unless asked otherwise (fp16 LayerNorm after attention can overflow, jetson.md 6.3).
@@ -288,11 +289,44 @@ def matmul_relu_to_gemm(model) -> int:
     return done
 
 
+def schedule_before_inplace_adds(model) -> int:
+    """Reorder nodes (the function is unchanged) so that an Add's operand can be overwritten in
+    place: every other reader of the operand that could already run is moved in front of the
+    Add. onnxruntime runs nodes in the file's order where it may, and fuses a residual Add into
+    the Conv before it, accumulating into the residual's buffer only when nothing reads that
+    tensor afterwards. In METER the decoder's skip conv reads y1, which is also the residual
+    of encoder.mv2.2: run first, it lets that block's last conv work in place (84 -> 66 us).
+    Returns the number of nodes moved."""
+    g = model.graph
+    nodes = list(g.node)
+    moved = 0
+    i = 0
+    while i < len(nodes):
+        add = nodes[i]
+        if add.op_type != "Add":
+            i += 1
+            continue
+        ready = {t.name for t in g.input} | set(_initializers(g)) | {""}
+        for n in nodes[:i]:
+            ready.update(n.output)
+        early = [n for n in nodes[i + 1:]
+                 if any(t in add.input for t in n.input) and all(t in ready for t in n.input)]
+        for n in early:
+            nodes.remove(n)
+            nodes.insert(nodes.index(add), n)
+            moved += 1
+        i = nodes.index(add) + 1
+    del g.node[:]
+    g.node.extend(nodes)
+    return moved
+
+
 # onnxruntime's NCHWc block on AVX-512 (channels are padded to it); see split_concat_convs.
 NCHWC_BLOCK = 16
 
 DEFAULT_PASSES = ("fold_conv_pairs", "split_concat_convs", "conv_transpose_output_padding",
-                  "fuse_pad_into_conv", "constant_pad_amounts", "matmul_relu_to_gemm")
+                  "fuse_pad_into_conv", "constant_pad_amounts", "matmul_relu_to_gemm",
+                  "schedule_before_inplace_adds")
 
 
 def optimize_graph(model, passes: Sequence[str] = DEFAULT_PASSES):
@@ -304,7 +338,8 @@ def optimize_graph(model, passes: Sequence[str] = DEFAULT_PASSES):
              "conv_transpose_output_padding": rewrite_conv_transpose_output_padding,
              "fuse_pad_into_conv": fuse_pad_into_conv,
              "constant_pad_amounts": constant_pad_amounts,
-             "matmul_relu_to_gemm": matmul_relu_to_gemm}
+             "matmul_relu_to_gemm": matmul_relu_to_gemm,
+             "schedule_before_inplace_adds": schedule_before_inplace_adds}
     for name in passes:
         table[name](model)
     del model.graph.value_info[:]

@@ -306,6 +306,36 @@ def test_matmul_then_relu_becomes_a_fusable_gemm():
     np.testing.assert_allclose(run(model), want, rtol=1e-6, atol=1e-6)
 
 
+def test_readers_of_an_add_operand_are_scheduled_before_the_add():
+    import onnxruntime as ort
+
+    rng = np.random.default_rng(0)
+    w = lambda name: numpy_helper.from_array(rng.standard_normal((4, 4, 1, 1)).astype(np.float32), name)
+    nodes = [helper.make_node("Conv", ["x", "w1"], ["y"], name="first"),
+             helper.make_node("Conv", ["y", "w2"], ["z"], name="body"),
+             helper.make_node("Add", ["z", "y"], ["r"], name="residual"),       # y is its operand...
+             helper.make_node("Relu", ["r"], ["s"], name="after"),
+             helper.make_node("Conv", ["y", "w3"], ["k"], name="skip"),         # ...and read again here
+             helper.make_node("Conv", ["s", "w4"], ["u"], name="late"),         # needs the Add: stays
+             helper.make_node("Add", ["u", "k"], ["out"], name="join")]
+    vi = lambda n: helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 4, 3, 3])
+    model = helper.make_model(helper.make_graph(nodes, "g", [vi("x")], [vi("out")], [w("w1"), w("w2"), w("w3"), w("w4")]),
+                              opset_imports=[helper.make_opsetid("", 13)])
+    x = rng.standard_normal((1, 4, 3, 3)).astype(np.float32)
+    run = lambda m: ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+    want = run(model)
+    assert graph_opt.schedule_before_inplace_adds(model) == 1
+    assert [n.name for n in model.graph.node] == ["first", "body", "skip", "residual", "after", "late", "join"]
+    onnx.checker.check_model(model, full_check=True)
+    np.testing.assert_array_equal(run(model), want)
+    assert graph_opt.schedule_before_inplace_adds(model) == 0                # idempotent
+
+
+def test_the_decoders_skip_conv_runs_before_the_residual_add_it_would_block(exported):
+    names = [n.name for n in onnx.load(str(exported["optimized"].path)).graph.node]
+    assert names.index("/decoder/tail/mix_skip/Conv") < names.index("/encoder/mv2.2/Add")
+
+
 def test_official_checkpoints_get_the_exp_attention():
     from meter_edge.export_modules import EXP_SCORE_LIMIT, to_export_form
     from meter_edge.model import create_model
