@@ -204,8 +204,10 @@ class TokenAttention(nn.Module):
     proves the scores small enough (EXP_SCORE_LIMIT, EXP_SUM_LIMIT), softmax(s) @ v becomes
     num / den of (v | 1)^T @ exp(s^T): scores are computed transposed (keys x queries, from k
     and q^T), Exp replaces Softmax (no max pass, no normalizing pass), and a row of ones padded
-    onto each head's v^T makes the same MatMul produce the denominators. q^T, (v | 1)^T and the output go through single-axis permutes, which
-    onnxruntime runs as 2-D transposes. Otherwise k comes out transposed and Softmax stays."""
+    onto each head's v^T makes the same MatMul produce the denominators. q^T, (v | 1)^T and the
+    output go through single-axis permutes, which onnxruntime runs as 2-D transposes. Otherwise
+    (or where a chunk's scores outgrow ATTENTION_CHUNK_BYTES) k comes out transposed and
+    Softmax stays."""
 
     def __init__(self, attn, norm: Optional[nn.LayerNorm] = None, exp_softmax: bool = True):
         super().__init__()
