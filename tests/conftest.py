@@ -95,3 +95,12 @@ def kitti_xxs_onnx(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("kitti_model") / "kitti-xxs.onnx"
     return export_onnx("xxs", dataset="kitti", weights=str(KITTI_XXS), output=out, gate=False).path
+
+
+def cardless_copy(model_path, dst):
+    """A copy of an exported ONNX file without its metadata_props (no meter-edge model card)."""
+    onnx = pytest.importorskip("onnx")
+    m = onnx.load(str(model_path))
+    del m.metadata_props[:]
+    onnx.save(m, str(dst))
+    return dst

@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from meter_edge.cli import app
+from conftest import cardless_copy
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -165,10 +166,7 @@ def test_check_save_and_load_io_work_without_torch(exported_xxs, tmp_path):
 def test_check_bad_inputs(tmp_path, exported_xxs):
     res = _cli("check", tmp_path / "missing.onnx")
     assert res.exit_code == 2 and "does not exist" in _stderr(res)
-    bare = tmp_path / "bare.onnx"
-    m = onnx.load(str(exported_xxs))
-    del m.metadata_props[:]
-    onnx.save(m, str(bare))
+    bare = cardless_copy(exported_xxs, tmp_path / "bare.onnx")
     res = _cli("check", bare)
     assert res.exit_code == 2 and "has no meter-edge model card" in _stderr(res)
     res = _cli("check", exported_xxs, "--load-io", tmp_path / "none.npz")

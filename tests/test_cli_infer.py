@@ -15,6 +15,7 @@ from meter_edge.cli import app
 from meter_edge.runtime.io import read_depth_png, read_image
 from meter_edge.runtime.pointcloud import read_ply, resolve_intrinsics
 from meter_edge.runtime.preprocess import cv2
+from conftest import cardless_copy
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
@@ -224,11 +225,7 @@ def test_variant_uses_the_cached_export_or_says_how(nyu_xxs_onnx, tmp_path):
 
 
 def test_cardless_onnx_needs_explicit_description(nyu_xxs_onnx, tmp_path):
-    onnx = pytest.importorskip("onnx")
-    m = onnx.load(str(nyu_xxs_onnx))
-    del m.metadata_props[:]
-    bare = tmp_path / "plain.onnx"
-    onnx.save(m, str(bare))
+    bare = cardless_copy(nyu_xxs_onnx, tmp_path / "plain.onnx")
     r = cli(IMG1, "--model", bare, "-o", tmp_path / "a")
     line = one_error_line(r.stderr)
     assert r.returncode == 2 and "no meter-edge model card" in line and "--normalize" in line and "--unit" in line

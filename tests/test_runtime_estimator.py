@@ -9,6 +9,7 @@ from meter_edge.errors import InputError, ModelCardError
 from meter_edge.runtime.estimator import DepthEstimator
 from meter_edge.runtime.io import read_image
 from meter_edge.runtime.preprocess import cv2
+from conftest import cardless_copy
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -100,11 +101,7 @@ def test_grayscale_rgba_and_16bit_inputs(nyu):
 
 
 def test_card_overrides_and_cardless_model(nyu_xxs_onnx, tmp_path):
-    onnx = pytest.importorskip("onnx")
-    m = onnx.load(str(nyu_xxs_onnx))
-    del m.metadata_props[:]
-    bare = tmp_path / "bare.onnx"
-    onnx.save(m, str(bare))
+    bare = cardless_copy(nyu_xxs_onnx, tmp_path / "bare.onnx")
     with pytest.raises(ModelCardError, match="no meter-edge model card"):
         DepthEstimator(bare)
     with pytest.raises(ModelCardError, match="--normalize .*--unit"):
