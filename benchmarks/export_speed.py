@@ -104,13 +104,17 @@ def main(argv=None) -> int:
 
     def stats(v):
         q = np.percentile(v, [10, 50, 90])
-        return {"p10_ms": round(float(q[0]), 3), "median_ms": round(float(q[1]), 3),
+        return {"min_ms": round(float(np.min(v)), 3), "p10_ms": round(float(q[0]), 3),
+                "median_ms": round(float(q[1]), 3),
                 "p90_ms": round(float(q[2]), 3), "mean_ms": round(statistics.fmean(v), 3), "n": len(v)}
 
     res = {k: stats(v) for k, v in times.items()}
     paired = {k: round(float(np.median(np.array(best["plain"]) / np.array(v))), 3) for k, v in best.items()}
     speedups = {k: round(res["plain"]["median_ms"] / v["median_ms"], 3) for k, v in res.items()}
     speedups_p10 = {k: round(res["plain"]["p10_ms"] / v["p10_ms"], 3) for k, v in res.items()}
+    # The fastest run of each graph: the least disturbed by other tenants (they only add time),
+    # but also the most sensitive to a lucky memory placement of one session. Secondary only.
+    speedups_min = {k: round(res["plain"]["min_ms"] / v["min_ms"], 3) for k, v in res.items()}
     out = {
         "what": "METER-%s %dx%d, onnxruntime CPU provider, plain torch.onnx.export vs export_onnx(optimize=True)"
                 % (args.variant, size[0], size[1]),
@@ -118,7 +122,7 @@ def main(argv=None) -> int:
         "threads": args.threads, "rounds": args.rounds, "runs_per_round": args.runs,
         "sessions_per_graph": args.sessions,
         "results": res, "speedup": paired["optimized"], "speedups_paired_rounds": paired,
-        "speedups_median": speedups, "speedups_p10": speedups_p10,
+        "speedups_median": speedups, "speedups_p10": speedups_p10, "speedups_min": speedups_min,
         "load_average_1m_before": load_before,
         "ops_plain": plain.ops, "ops_optimized": fast.ops,
         "gate_max_abs_optimized": max(o.max_abs for o in fast.gate.outputs),
