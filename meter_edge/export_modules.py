@@ -5,13 +5,14 @@ builds, from a loaded METER, modules that compute the same function with a bette
 
 * **METER blocks, ``attention="tokens"`` (the default).** See :class:`FastMETERBlock` and
   :class:`TokenTransformer`.
-  * conv2 stays a 1x1 conv. The unfold to 2-D token-major (B*N*4, dim) tokens is an
+  * conv2 stays a 1x1 conv. The unfold to 2-D token-major (B*4*N, dim) tokens is an
     NCHW -> NHWC permute, which onnxruntime folds into its NCHWc reorder, plus one Transpose
-    that moves whole 2*dim rows. There is no 6-D permute. The fold is the same in reverse.
+    that moves whole image rows. There is no 6-D permute. The fold is the same in reverse.
   * The Linears run on 2-D tokens, so they export as Gemm, which fuses the MLP's ReLU.
   * LayerNorm stays fusable, and absorbs the biases of the Linears after it
     (:func:`fold_layernorm_bias`): q, k, v and the MLP's first Linear have no bias.
-  * q, k and v are three MatMuls: no Split/Squeeze, and the scale is in the q weights.
+  * q, k and v come from one Gemm (the scale in the q rows) and one 2-D Transpose to
+    channel-major (B, 4, rows, N), whose pieces the attention MatMuls take as they are.
   * Softmax becomes Exp where :func:`attention_bounds` proves every score small enough for
     float32 (all official checkpoints): scores are computed transposed, a ones row in v gives
     the denominators, and the normalized ones row carries to_out's bias; the residual Add is
@@ -185,29 +186,38 @@ def fold_layernorm_bias(norm: nn.LayerNorm, linears) -> Optional[nn.LayerNorm]:
     return new
 
 
-def _chunked(fn, chunks: int, q, k, v):
-    """fn(q, k, v) over ``chunks`` equal chunks of axis 1 (patch offsets), concatenated; no
-    Split or Concat when chunks is 1."""
-    if chunks == 1:
-        return fn(q, k, v)
-    p = q.shape[1] // chunks
-    return torch.cat([fn(*t) for t in zip(q.split(p, 1), k.split(p, 1), v.split(p, 1))], dim=1)
+def patch_tokens(seq):
+    """(B, 4, N, dim) patch-offset sequences (offset p = ph*2 + pw, as unfold_patches) -> the
+    2-D tokens :class:`TokenTransformer` works on, (B*4*N, dim) with row ((b*2 + ph)*N + n)*2
+    + pw. That order is what FastMETERBlock's unfold gives with one Transpose of whole rows."""
+    b, p, n, d = seq.shape
+    return seq.reshape(b, 2, 2, n, d).transpose(2, 3).reshape(b * p * n, d)
+
+
+def patch_sequences(tokens, b: int):
+    """Inverse of :func:`patch_tokens`: (B*4*N, dim) -> (B, 4, N, dim)."""
+    d = tokens.shape[-1]
+    return tokens.reshape(b, 2, -1, 2, d).transpose(2, 3).reshape(b, 4, -1, d)
 
 
 class TokenAttention(nn.Module):
-    """:class:`meter_edge.model.Attention` on 2-D token-major tokens (B*N*4, dim): row
-    (b*N + n)*4 + p is patch offset p of position n of image b. q, k and v come from three
-    Linears on row slices of to_qkv (no Split/Squeeze), the 1/sqrt(hd) scale is folded into the
-    q weights, and large score tensors are computed in :func:`attention_chunks` chunks.
+    """:class:`meter_edge.model.Attention` on the 2-D tokens of :func:`patch_tokens` (B*4*N,
+    dim). q, k and v come from one Gemm (the 1/sqrt(hd) scale folded into the q rows). One
+    Transpose makes its output channel-major, (B, 4, rows, N). That is a 2-D transpose of each
+    image's (N, 2*rows) blocks, per ph, which onnxruntime runs fast. It leaves each patch
+    offset's q^T, k^T and v^T contiguous. Where the scores are large, they are computed in
+    :func:`attention_chunks` chunks of patch offsets. With one offset per chunk, a single Split
+    cuts all the pieces.
 
     With ``norm`` (the LayerNorm in front) and ``exp_softmax``, where :func:`attention_bounds`
     proves the scores small enough (EXP_SCORE_LIMIT, EXP_SUM_LIMIT), softmax(s) @ v becomes
-    num / den of (v | 1)^T @ exp(s^T): scores are computed transposed (keys x queries, from k
-    and q^T), Exp replaces Softmax (no max pass, no normalizing pass), and a row of ones padded
-    onto each head's v^T makes the same MatMul produce the denominators. q^T, (v | 1)^T and the
-    output go through single-axis permutes, which onnxruntime runs as 2-D transposes. Otherwise
-    (or where a chunk's scores outgrow ATTENTION_CHUNK_BYTES) k comes out transposed and
-    Softmax stays."""
+    num / den of (v | 1)^T @ exp(s^T). The scores are computed transposed (keys x queries).
+    Exp replaces Softmax: no max pass, no normalizing pass. A row of ones under each head's
+    v^T makes the same MatMul produce the denominators. After the LayerNorm bias fold
+    (:meth:`ones_row_from`) that row comes from the Gemm itself, else from a Pad. Dividing
+    all rows leaves an exact row of ones (den / den), which carries to_out's bias through its
+    weight, and the residual is the to_out Gemm's C. Otherwise (or where a chunk's scores
+    outgrow ATTENTION_CHUNK_BYTES) Softmax stays."""
 
     def __init__(self, attn, norm: Optional[nn.LayerNorm] = None, exp_softmax: bool = True):
         super().__init__()
@@ -215,6 +225,7 @@ class TokenAttention(nn.Module):
         inner = hs * hd
         w = attn.to_qkv.weight.detach()                                   # (3*inner, dim)
         dim = w.shape[1]
+        # three Linears (fold_layernorm_bias edits each); forward concatenates their weights
         self.to_q = nn.Linear(dim, inner, bias=False, dtype=w.dtype)
         self.to_k = nn.Linear(dim, inner, bias=False, dtype=w.dtype)
         self.to_v = nn.Linear(dim, inner, bias=False, dtype=w.dtype)
@@ -224,6 +235,7 @@ class TokenAttention(nn.Module):
         self.score_bound, self.v_bound = attention_bounds(norm, attn) if norm is not None else (math.inf, math.inf)
         self.exp_softmax = exp_softmax and self.score_bound <= EXP_SCORE_LIMIT
         self.to_out = attn.to_out[0]
+        self.v_ones = None                                                # see ones_row_from
         if self.exp_softmax:
             # (o_h | 1) per head -> dim: to_out's weight, and its bias on head 0's ones row
             wo, bo = self.to_out.weight.detach(), self.to_out.bias.detach()        # (dim, inner), (dim,)
@@ -232,45 +244,71 @@ class TokenAttention(nn.Module):
             wa[0, hd] = bo
             self.out_ones = nn.Parameter(wa.reshape(hs * (hd + 1), -1), requires_grad=False)
 
+    def ones_row_from(self, norm: nn.LayerNorm) -> None:
+        """Call after :func:`fold_layernorm_bias` moved the q/k/v biases into ``norm``. Its every
+        output y then has sum_i y_i / gamma_i = dim. So a weight row (1 / gamma) / dim under
+        each head's v rows yields that head's row of ones: exact in real arithmetic, 1 + O(1e-6)
+        in float32, which only scales the denominators it forms."""
+        g = norm.weight.detach()
+        self.v_ones = (1.0 / g) / g.numel()
+
     def exp_form_safe(self, tokens: int) -> bool:
         """Whether the Exp form is exact-safe for sequences of ``tokens`` tokens."""
         return self.exp_softmax and (math.log(tokens) + self.score_bound + math.log1p(self.v_bound)
                                      <= EXP_SUM_LIMIT)
 
     def forward(self, x, b: int, residual=None):
-        """Attention of the tokens x (B*N*4, dim), plus ``residual`` (same shape) if given."""
+        """Attention of the tokens x (B*4*N, dim), plus ``residual`` (same shape) if given."""
         p = 4
         n = x.shape[0] // (b * p)
         hs, hd = self.heads, self.head_dim
+        inner = hs * hd
         c = attention_chunks(p, n, ATTENTION_CHUNK_BYTES // hs)          # chunks of patch offsets
-        # The Exp form's attn @ v packs the transposed scores (its B operand); that pays only
-        # while a chunk's scores stay in cache (KITTI's 192x636: block 1 has 3.7 MB chunks and
-        # measured 1.21x with Softmax vs 1.18x with Exp; benchmarks/export_speed.md).
-        if self.exp_form_safe(n) and p // c * hs * n * n * 4 <= ATTENTION_CHUNK_BYTES:
-            qt = self.to_q(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)     # (B, 4, heads, hd, N)
-            k = self.to_k(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)      # (B, 4, heads, N, hd)
-            vt = self.to_v(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)     # (B, 4, heads, hd, N)
-            vt = F.pad(vt, (0, 0, 0, 1), value=1.0)                               # + a row of ones
-            o = _chunked(lambda qc, kc, vc: torch.matmul(vc, torch.exp(torch.matmul(kc, qc))), c, qt, k, vt)
+        # The Exp form's (v | 1)^T @ exp(s^T) packs the transposed scores (its B operand); that
+        # pays only while a chunk's scores stay in cache (KITTI's 192x636: block 1 has 3.7 MB
+        # chunks and measured 1.21x with Softmax vs 1.18x with Exp; benchmarks/export_speed.md).
+        exp_form = self.exp_form_safe(n) and p // c * hs * n * n * 4 <= ATTENTION_CHUNK_BYTES
+        ones = exp_form and self.v_ones is not None
+        vr = hd + 1 if ones else hd                                      # v rows per head
+        wv = self.to_v.weight
+        if ones:
+            wv = torch.cat([wv.reshape(hs, hd, -1), self.v_ones.expand(hs, 1, -1)], 1).reshape(hs * vr, -1)
+        w = torch.cat([self.to_q.weight, self.to_k.weight, wv])          # one initializer in the export
+        rows = [inner, inner, hs * vr]                                   # Python ints: a Split, not Slices
+        t = F.linear(x, w).reshape(b, 2, n, 2 * sum(rows)).transpose(2, 3)   # (B, ph, pw * rows, N)
+        if c == p:                                                       # one Split: 3 pieces per offset
+            pieces = t.reshape(b, p * sum(rows), n).split(rows * p, dim=1)
+            chunks = [pieces[i:i + 3] for i in range(0, 3 * p, 3)]
+        else:
+            qkv = t.reshape(b, p, sum(rows), n).split(rows, dim=2)
+            chunks = list(zip(*(u.split(p // c, 1) for u in qkv))) if c > 1 else [qkv]
+        outs = []
+        for qc, kc, vc in chunks:                                        # each (B, offsets, heads, rows, N)
+            qc, kc = (u.reshape(b, -1, hs, hd, n) for u in (qc, kc))
+            vc = vc.reshape(b, -1, hs, vr, n)
+            if exp_form:
+                if not ones:
+                    vc = F.pad(vc, (0, 0, 0, 1), value=1.0)                # + a row of ones
+                outs.append(torch.matmul(vc, torch.exp(torch.matmul(kc.transpose(-1, -2), qc))))
+            else:
+                a = torch.softmax(torch.matmul(qc.transpose(-1, -2), kc), dim=-1)   # (.., queries, keys)
+                outs.append(torch.matmul(vc, a.transpose(-1, -2)))
+        o = torch.cat(outs, dim=1) if len(outs) > 1 else outs[0]         # (B, 4, heads, r, N)
+        r = o.shape[3]
+        if exp_form:
             # rows 0..hd-1: numerators, row hd: the denominator. Dividing all rows keeps a row
             # of exact ones (den / den), which carries to_out's bias through its weight.
-            o = (o / o[:, :, :, hd:]).permute(0, 4, 1, 2, 3).reshape(b * n * p, hs * (hd + 1))
-            if residual is None:
-                return torch.matmul(o, self.out_ones)
-            return torch.addmm(residual, o, self.out_ones)                  # one Gemm: C = residual
-        q = self.to_q(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
-        k = self.to_k(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 4, 1)  # (B, 4, heads, hd, N)
-        # 5-D permutes: measured 3x faster in onnxruntime than the same data movement written
-        # as a 4-D (B, N, 4*heads, hd) -> (B, 4*heads, N, hd) permute.
-        v = self.to_v(x).reshape(b, n, p, hs, hd).permute(0, 2, 3, 1, 4)  # (B, 4, heads, N, hd)
-        o = _chunked(lambda qc, kc, vc: torch.matmul(torch.softmax(torch.matmul(qc, kc), dim=-1), vc), c, q, k, v)
-        o = self.to_out(o.permute(0, 3, 1, 2, 4).reshape(b * n * p, hs * hd))
+            o = o / o[:, :, :, hd:]
+        o = o.reshape(b, 2, 2 * hs * r, n).transpose(2, 3).reshape(b * p * n, hs * r)   # tokens again
+        if exp_form:
+            return torch.matmul(o, self.out_ones) if residual is None else torch.addmm(residual, o, self.out_ones)
+        o = self.to_out(o)
         return o if residual is None else o + residual
 
 
 class TokenTransformer(nn.Module):
-    """:class:`meter_edge.model.Transformer` on 2-D (B*N*4, dim) tokens (LayerNorm and MLP act
-    per token, so only the attention needs the layout). 2-D on purpose: the Linears export as
+    """:class:`meter_edge.model.Transformer` on 2-D (B*4*N, dim) tokens in :func:`patch_tokens`
+    order (LayerNorm and MLP act per token, so only the attention needs the layout). 2-D on purpose: the Linears export as
     ONNX Gemm, which onnxruntime fuses with the MLP's ReLU (a 3-D MatMul + Add gets reshapes
     around its Gemm and keeps the ReLU separate).
 
@@ -301,16 +339,19 @@ class TokenTransformer(nn.Module):
                                             requires_grad=False)          # (hidden, C)
         if fold_ln_bias:                                                  # bias-free q/k/v and MLP-in
             a = self.attn
-            self.norm1 = fold_layernorm_bias(self.norm1, [a.to_q, a.to_k, a.to_v]) or self.norm1
+            folded = fold_layernorm_bias(self.norm1, [a.to_q, a.to_k, a.to_v])
+            if folded is not None:
+                self.norm1 = folded
+                a.ones_row_from(folded)                                   # v's ones row from the Gemm
             if self.folded:
                 self.norm2 = fold_layernorm_bias(self.norm2, [self.ff_in]) or self.norm2
 
-    def forward(self, x, b: int):                                     # (B*N*4, dim)
+    def forward(self, x, b: int):                                     # (B*4*N, dim)
         x = self.attn(self.norm1(x), b, residual=x)
         if not self.folded:
             return self.ff(self.norm2(x)) + x
-        h = torch.relu(self.ff_in(self.norm2(x)))                        # (B*N*4, hidden)
-        return torch.addmm(self.skip_then(x), h, self.hidden_then)      # (B*N*4, C): then(x3)
+        h = torch.relu(self.ff_in(self.norm2(x)))                        # (B*4*N, hidden)
+        return torch.addmm(self.skip_then(x), h, self.hidden_then)      # (B*4*N, C): then(x3)
 
 
 class FastMETERBlock(nn.Module):
@@ -365,15 +406,15 @@ class FastMETERBlock(nn.Module):
         if self.tokens:
             # Token-major unfold with two cheap Transposes instead of the 6-D one: the NCHW ->
             # NHWC permute is the one onnxruntime folds into its NCHWc ReorderOutput, and
-            # (h, ph, w, pw*dim) -> (h, w, ph, pw*dim) moves whole 2*dim rows. Row
-            # (b*N + n)*4 + p = image b, position n, offset p. The fold is the same in reverse
+            # (h, ph, 2w*dim) -> (ph, h, 2w*dim) moves whole rows of the image. The token order
+            # is patch_tokens': row ((b*2 + ph)*N + n)*2 + pw. The fold is the same in reverse
             # (its NHWC -> NCHW permute folds into ReorderInput).
             d = self.dim
             t = torch.relu(self.unfold_1x1(y)).permute(0, 2, 3, 1)          # (B, 2h, 2w, dim)
-            t = t.reshape(b, h, 2, w, 2 * d).transpose(2, 3).reshape(b * h * w * 4, d)
-            t = torch.relu(self.transformer(t, b))                        # (B*N*4, C): conv3 included
+            t = t.reshape(b, h, 2, 2 * w * d).transpose(1, 2).reshape(b * h * w * 4, d)
+            t = torch.relu(self.transformer(t, b))                        # (B*4*N, C): conv3 included
             c = t.shape[-1]
-            t = t.reshape(b, h, w, 2, 2 * c).transpose(2, 3).reshape(b, hh, ww, c)
+            t = t.reshape(b, 2, h, 2 * w * c).transpose(1, 2).reshape(b, hh, ww, c)
             return self.conv4(torch.cat([t.permute(0, 3, 1, 2), x], dim=1))
         t = torch.relu(self.unfold_conv(y))                           # (B, 4*dim, h, w)
         t = t.reshape(b, 4, self.dim, h * w).transpose(2, 3)          # (B, 4, N, dim)

@@ -156,7 +156,7 @@ def test_export_form_equals_the_reference_model(attention):
 def test_token_transformer_folds_conv3_into_the_mlp_exactly():
     # conv3 after the transformer: then(x2 + W2 h + b2) computed as W3 x2 + (W3 W2) h + ... (no Add,
     # and a hidden -> C weight instead of hidden -> dim); float64, so only the algebra is tested
-    from meter_edge.export_modules import TokenTransformer
+    from meter_edge.export_modules import TokenTransformer, patch_tokens
     from meter_edge.model import Transformer, unfold_patches
 
     torch.manual_seed(0)
@@ -168,11 +168,11 @@ def test_token_transformer_folds_conv3_into_the_mlp_exactly():
     assert not hasattr(folded, "ff") and folded.hidden_then.shape == (32, 12)
     x = torch.randn(2, 16, 6, 8, dtype=torch.float64)                    # (B, dim, 2h, 2w)
     seq = unfold_patches(x)                                              # (B, 4, N, dim)
-    tokens = seq.permute(0, 2, 1, 3).reshape(-1, 16)                     # token-major rows (b*N + n)*4 + p
+    tokens = patch_tokens(seq)                                           # rows ((b*2 + ph)*N + n)*2 + pw
     with torch.no_grad():
-        want = then(t(seq)).permute(0, 2, 1, 3).reshape(-1, 12)
+        want = patch_tokens(then(t(seq)))
         torch.testing.assert_close(folded(tokens, 2), want, rtol=1e-12, atol=1e-12)
-        torch.testing.assert_close(TokenTransformer(t)(tokens, 2), t(seq).permute(0, 2, 1, 3).reshape(-1, 16),
+        torch.testing.assert_close(TokenTransformer(t)(tokens, 2), patch_tokens(t(seq)),
                                    rtol=1e-12, atol=1e-12)
 
 
@@ -209,16 +209,16 @@ def test_attention_bounds_hold_for_any_input():
 
 
 def test_exp_attention_is_the_softmax_exactly_and_falls_back_where_unproven():
-    from meter_edge.export_modules import EXP_SCORE_LIMIT, TokenTransformer
+    from meter_edge.export_modules import EXP_SCORE_LIMIT, TokenTransformer, patch_tokens
     from meter_edge.model import unfold_patches
 
     t = _random_transformer()
     then = torch.nn.Linear(16, 12).double()
     x = torch.randn(2, 16, 6, 8, dtype=torch.float64)                    # (B, dim, 2h, 2w)
     seq = unfold_patches(x)
-    tokens = seq.permute(0, 2, 1, 3).reshape(-1, 16)
+    tokens = patch_tokens(seq)
     with torch.no_grad():
-        want = then(t(seq)).permute(0, 2, 1, 3).reshape(-1, 12)
+        want = patch_tokens(then(t(seq)))
         fast = TokenTransformer(t, then=then).eval()
         assert fast.attn.exp_softmax and fast.attn.exp_form_safe(12)
         torch.testing.assert_close(fast(tokens, 2), want, rtol=1e-12, atol=1e-12)
@@ -228,7 +228,7 @@ def test_exp_attention_is_the_softmax_exactly_and_falls_back_where_unproven():
         big = _random_transformer(std=3.0)                                # scores may reach e^64: Softmax
         slow = TokenTransformer(big, then=then).eval()
         assert slow.attn.score_bound > EXP_SCORE_LIMIT and not slow.attn.exp_softmax
-        torch.testing.assert_close(slow(tokens, 2), then(big(seq)).permute(0, 2, 1, 3).reshape(-1, 12),
+        torch.testing.assert_close(slow(tokens, 2), patch_tokens(then(big(seq))),
                                    rtol=1e-12, atol=1e-12)
         off = TokenTransformer(t, then=then, exp_softmax=False).eval()
         assert not off.attn.exp_softmax
@@ -265,7 +265,7 @@ def test_layernorm_absorbs_the_biases_of_the_linears_after_it_exactly():
 
 
 def test_token_transformer_with_folded_layernorm_biases_is_exact():
-    from meter_edge.export_modules import TokenTransformer
+    from meter_edge.export_modules import TokenTransformer, patch_tokens
     from meter_edge.model import unfold_patches
 
     t = _random_transformer()
@@ -273,13 +273,52 @@ def test_token_transformer_with_folded_layernorm_biases_is_exact():
         norm.weight.data = norm.weight.data.abs() + 0.5
     then = torch.nn.Linear(16, 12).double()
     seq = unfold_patches(torch.randn(2, 16, 6, 8, dtype=torch.float64))
-    tokens = seq.permute(0, 2, 1, 3).reshape(-1, 16)
+    tokens = patch_tokens(seq)
     with torch.no_grad():
         fast = TokenTransformer(t, then=then).eval()
         assert fast.attn.to_q.bias is None and fast.attn.to_v.bias is None and fast.ff_in.bias is None
         assert fast.norm1 is not t.layers[0][0].norm and t.layers[0][1].fn.net[0].bias is not None  # t untouched
-        torch.testing.assert_close(fast(tokens, 2), then(t(seq)).permute(0, 2, 1, 3).reshape(-1, 12),
+        torch.testing.assert_close(fast(tokens, 2), patch_tokens(then(t(seq))),
                                    rtol=1e-12, atol=1e-12)
+
+
+def test_patch_tokens_order_and_inverse():
+    # row ((b*2 + ph)*N + n)*2 + pw: what FastMETERBlock's one-Transpose unfold produces
+    from meter_edge.export_modules import patch_sequences, patch_tokens
+    from meter_edge.model import unfold_patches
+
+    x = torch.arange(2 * 3 * 4 * 6, dtype=torch.float64).reshape(2, 3, 4, 6)    # (B, dim, 2h, 2w)
+    tokens = patch_tokens(unfold_patches(x))                                      # (B*4*N, dim)
+    b, d, hh, ww = x.shape
+    want = x.permute(0, 2, 3, 1).reshape(b, hh // 2, 2, ww * d).transpose(1, 2).reshape(-1, d)
+    assert torch.equal(tokens, want)
+    assert torch.equal(patch_sequences(tokens, 2), unfold_patches(x))
+
+
+@pytest.mark.parametrize("budget", [None, 4608, 2304, 1000])   # 1, 2 and 4 chunks with Exp; 4 with Softmax
+@pytest.mark.parametrize("well_conditioned", [True, False])     # v's ones row from the Gemm / from a Pad
+def test_token_attention_is_exact_in_every_chunking_and_form(monkeypatch, budget, well_conditioned):
+    from meter_edge import export_modules
+    from meter_edge.export_modules import TokenTransformer, attention_chunks, patch_tokens
+    from meter_edge.model import unfold_patches
+
+    if budget is not None:
+        monkeypatch.setattr(export_modules, "ATTENTION_CHUNK_BYTES", budget)
+    t = _random_transformer()
+    if well_conditioned:
+        for norm in (t.layers[0][0].norm, t.layers[0][1].norm):
+            norm.weight.data = norm.weight.data.abs() + 0.5
+    then = torch.nn.Linear(16, 12).double()
+    seq = unfold_patches(torch.randn(2, 16, 6, 8, dtype=torch.float64))         # 12 tokens per offset
+    with torch.no_grad():
+        fast = TokenTransformer(t, then=then).eval()
+        a = fast.attn
+        assert (a.v_ones is not None) == well_conditioned
+        chunks = attention_chunks(4, 12, export_modules.ATTENTION_CHUNK_BYTES // 4)
+        assert chunks == {None: 1, 4608: 2, 2304: 4, 1000: 4}[budget]
+        exp_form = a.exp_form_safe(12) and 4 // chunks * 4 * 144 * 4 <= export_modules.ATTENTION_CHUNK_BYTES
+        assert exp_form == (budget != 1000)
+        torch.testing.assert_close(fast(patch_tokens(seq), 2), patch_tokens(then(t(seq))), rtol=1e-12, atol=1e-12)
 
 
 def test_matmul_then_relu_becomes_a_fusable_gemm():
@@ -432,13 +471,11 @@ def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported)
     # the phase-layout tail: its ConvTranspose, crop and Pad are gone, one DepthToSpace at the end
     assert plain.ops["ConvTranspose"] == 3 and opt.ops["ConvTranspose"] == 2
     assert opt.ops["DepthToSpace"] == 1
-    # attention as Exp (scores provably bounded): no Softmax; per block one Pad (the ones row of
-    # v^T, its amounts an initializer) and one Slice (the denominators)
-    assert "Softmax" not in opt.ops and opt.ops["Exp"] == 3 and opt.ops["Slice"] == 3 and opt.ops["Pad"] == 3
-    g = onnx.load(str(opt.path)).graph
-    inits = {t.name: numpy_helper.to_array(t) for t in g.initializer}
-    for pad in (n for n in g.node if n.op_type == "Pad"):
-        assert "attn" in pad.name and list(inits[pad.input[1]]) == [0, 0, 0, 0, 0, 0, 0, 0, 1, 0]
+    # attention as Exp (scores provably bounded): no Softmax; per block one Slice (the
+    # denominators) and one Split (q^T, k^T, v^T). No Pad: v's row of ones comes from the q/k/v
+    # Gemm (the LayerNorm bias fold makes (1 / gamma) / dim a weight row that yields 1)
+    assert "Softmax" not in opt.ops and opt.ops["Exp"] == 3 and opt.ops["Slice"] == 3 and opt.ops["Split"] == 3
+    assert "Pad" not in opt.ops
     m = onnx.load(str(opt.path))
     assert m.graph.node[-1].op_type == "DepthToSpace" and m.graph.node[-1].output[0] == "depth"
     def perms(path):
@@ -449,15 +486,20 @@ def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported)
     assert perms(plain.path).count(unfold) == 3 and perms(plain.path).count(fold) == 3
     assert unfold not in perms(opt.path) and fold not in perms(opt.path)
     # token-major unfold/fold (export_modules "tokens"): NCHW <-> NHWC permutes (folded into
-    # onnxruntime's NCHWc reorders) and one row-moving Transpose each way; nothing 6-D
+    # onnxruntime's NCHWc reorders) and one Transpose of image rows each way; in the attention,
+    # q/k/v to channel-major and back (2-D transposes of whole (N, rows) blocks) and k^T for
+    # QK^T (onnxruntime folds it into the MatMul); nothing 6-D
     assert perms(opt.path).count([0, 2, 3, 1]) == 3 and perms(opt.path).count([0, 3, 1, 2]) == 3
+    assert perms(opt.path).count([0, 2, 1, 3]) == 6               # unfold and fold rows
+    assert perms(opt.path).count([0, 1, 3, 2]) == 6               # q/k/v in, attention out
+    assert perms(opt.path).count([0, 1, 2, 4, 3]) == 3            # k^T
     assert all(len(p) <= 5 for p in perms(opt.path))
     # 2-D token Linears as Gemm, 4 per block: to_out (+ residual as C), the MLP's first Linear (no
     # C: its bias is folded into the LayerNorm; a Gemm so that onnxruntime fuses its ReLU), and
-    # conv3 folded into the MLP's second (two Gemms). q, k and v (bias folded too) are MatMuls.
+    # conv3 folded into the MLP's second (two Gemms). q, k and v (bias folded too) are one MatMul.
     gemms = [n for n in m.graph.node if n.op_type == "Gemm"]
     assert len(gemms) == 12 and sum(len(n.input) == 2 for n in gemms) == 3
-    assert opt.ops["MatMul"] == 3 * 3 + 3 * 2                 # q, k, v + QK^T and AV per block (1 chunk)
+    assert opt.ops["MatMul"] == 3 * 1 + 3 * 2                 # q/k/v + QK^T and AV per block (1 chunk)
     # no residual Add left in the transformers (only the decomposed LayerNorms' own Adds)
     assert not [n.name for n in m.graph.node if n.op_type == "Add" and "transformer" in n.name and "norm" not in n.name]
 
