@@ -235,7 +235,7 @@ class TokenAttention(nn.Module):
         self.score_bound, self.v_bound = attention_bounds(norm, attn) if norm is not None else (math.inf, math.inf)
         self.exp_softmax = exp_softmax and self.score_bound <= EXP_SCORE_LIMIT
         self.to_out = attn.to_out[0]
-        self.v_ones = None                                                # see ones_row_from
+        self.register_buffer("v_ones", None, persistent=False)           # see ones_row_from
         if self.exp_softmax:
             # (o_h | 1) per head -> dim: to_out's weight, and its bias on head 0's ones row
             wo, bo = self.to_out.weight.detach(), self.to_out.bias.detach()        # (dim, inner), (dim,)
