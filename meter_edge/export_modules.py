@@ -308,9 +308,9 @@ class TokenAttention(nn.Module):
 
 class TokenTransformer(nn.Module):
     """:class:`meter_edge.model.Transformer` on 2-D (B*4*N, dim) tokens in :func:`patch_tokens`
-    order (LayerNorm and MLP act per token, so only the attention needs the layout). 2-D on purpose: the Linears export as
-    ONNX Gemm, which onnxruntime fuses with the MLP's ReLU (a 3-D MatMul + Add gets reshapes
-    around its Gemm and keeps the ReLU separate).
+    order (LayerNorm and MLP act per token, so only the attention needs the layout). 2-D on
+    purpose: the Linears export as ONNX Gemm, which onnxruntime fuses with the MLP's ReLU (a
+    3-D MatMul + Add gets reshapes around its Gemm and keeps the ReLU separate).
 
     With ``then`` (a Linear dim -> C applied to the output; the METER block's conv3), the MLP's
     second Linear, the residual Add and ``then`` are folded: the layer's output x3 = x2 +

@@ -5,10 +5,9 @@
   KxK conv: W'[o] = sum_m W1[o, m] W3[m], b' = W1 b3 + b1. Exact in real arithmetic.
 * :func:`split_concat_convs`: Conv(Concat(a, b)) = Conv_a(a) + Conv_b(b) with the weight split
   along its input channels: no concatenated copy, and onnxruntime fuses the Add into the conv.
-* :func:`rewrite_conv_transpose_output_padding`: ConvTranspose(k3, s2, pads 1, output_padding 1)
-  is exactly ConvTranspose(k3, s2, pads 0) cropped by one row/column at the start (a Slice):
-  the full output has 2h+1 rows, the padded one keeps rows 1..2h. Some execution providers
-  mishandle output_padding; Slice and a padding-free ConvTranspose parse everywhere.
+* :func:`rewrite_conv_transpose_output_padding`: ConvTranspose(k3, s2, pads (1, 1),
+  output_padding 1) is exactly ConvTranspose(k3, s2, pads (1, 0)): the output_padding becomes
+  an asymmetric end pad. Some execution providers mishandle output_padding.
 * :func:`fuse_pad_into_conv`: a constant-zero spatial Pad in front of a Conv goes into its pads.
 * :func:`constant_pad_amounts`: the other Pads get their computed amounts as an initializer.
 * :func:`matmul_relu_to_gemm`: a 2-D MatMul by a constant, then Relu, as Gemm (fusable Relu).
