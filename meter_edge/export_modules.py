@@ -209,15 +209,19 @@ class TokenAttention(nn.Module):
     :func:`attention_chunks` chunks of patch offsets. With one offset per chunk, a single Split
     cuts all the pieces.
 
+    Attention is exp(s) or softmax(s) @ (v^T)^T with the scores s = (q^T)^T @ k^T (queries x
+    keys) as the A operand, so MLAS packs only the small v, and onnxruntime folds both
+    transposes into its MatMuls. One Transpose per block takes the outputs back to
+    channel-major.
+
     With ``norm`` (the LayerNorm in front) and ``exp_softmax``, where :func:`attention_bounds`
     proves the scores small enough (EXP_SCORE_LIMIT, EXP_SUM_LIMIT), softmax(s) @ v becomes
-    num / den of (v | 1)^T @ exp(s^T). The scores are computed transposed (keys x queries).
-    Exp replaces Softmax: no max pass, no normalizing pass. A row of ones under each head's
-    v^T makes the same MatMul produce the denominators. After the LayerNorm bias fold
-    (:meth:`ones_row_from`) that row comes from the Gemm itself, else from a Pad. Dividing
-    all rows leaves an exact row of ones (den / den), which carries to_out's bias through its
-    weight, and the residual is the to_out Gemm's C. Otherwise (or where a chunk's scores
-    outgrow ATTENTION_CHUNK_BYTES) Softmax stays."""
+    num / den of exp(s) @ (v | 1). Exp replaces Softmax: no max pass, no normalizing pass. A
+    row of ones under each head's v^T makes the same MatMul produce the denominators. After
+    the LayerNorm bias fold (:meth:`ones_row_from`) that row comes from the Gemm itself, else
+    from a Pad. Dividing all rows leaves an exact row of ones (den / den), which carries
+    to_out's bias through its weight, and the residual is the to_out Gemm's C. Otherwise
+    Softmax stays."""
 
     def __init__(self, attn, norm: Optional[nn.LayerNorm] = None, exp_softmax: bool = True):
         super().__init__()
@@ -264,10 +268,7 @@ class TokenAttention(nn.Module):
         hs, hd = self.heads, self.head_dim
         inner = hs * hd
         c = attention_chunks(p, n, ATTENTION_CHUNK_BYTES // hs)          # chunks of patch offsets
-        # The Exp form's (v | 1)^T @ exp(s^T) packs the transposed scores (its B operand); that
-        # pays only while a chunk's scores stay in cache (KITTI's 192x636: block 1 has 3.7 MB
-        # chunks and measured 1.21x with Softmax vs 1.18x with Exp; benchmarks/export_speed.md).
-        exp_form = self.exp_form_safe(n) and p // c * hs * n * n * 4 <= ATTENTION_CHUNK_BYTES
+        exp_form = self.exp_form_safe(n)
         ones = exp_form and self.v_ones is not None
         vr = hd + 1 if ones else hd                                      # v rows per head
         wv = self.to_v.weight
@@ -286,19 +287,25 @@ class TokenAttention(nn.Module):
         for qc, kc, vc in chunks:                                        # each (B, offsets, heads, rows, N)
             qc, kc = (u.reshape(b, -1, hs, hd, n) for u in (qc, kc))
             vc = vc.reshape(b, -1, hs, vr, n)
+            s = torch.matmul(qc.transpose(-1, -2), kc)                   # (.., queries, keys)
             if exp_form:
                 if not ones:
                     vc = F.pad(vc, (0, 0, 0, 1), value=1.0)                # + a row of ones
-                outs.append(torch.matmul(vc, torch.exp(torch.matmul(kc.transpose(-1, -2), qc))))
+                a = torch.exp(s)
             else:
-                a = torch.softmax(torch.matmul(qc.transpose(-1, -2), kc), dim=-1)   # (.., queries, keys)
-                outs.append(torch.matmul(vc, a.transpose(-1, -2)))
-        o = torch.cat(outs, dim=1) if len(outs) > 1 else outs[0]         # (B, 4, heads, r, N)
-        r = o.shape[3]
+                a = torch.softmax(s, dim=-1)
+            # the scores as the A operand: MLAS packs only the small (v | 1)^T
+            outs.append(torch.matmul(a, vc.transpose(-1, -2)))          # (.., queries, r)
+        o = torch.cat(outs, dim=1) if len(outs) > 1 else outs[0]         # (B, 4, heads, N, r)
+        r = o.shape[-1]
+        # back to channel-major. The Reshape after the Transpose keeps onnxruntime's transpose
+        # optimizer from moving it past the Div, whose denominators would then broadcast along
+        # the innermost axis (its slow case).
+        o = o.transpose(-1, -2).reshape(b * p * hs, r, n)
         if exp_form:
             # rows 0..hd-1: numerators, row hd: the denominator. Dividing all rows keeps a row
             # of exact ones (den / den), which carries to_out's bias through its weight.
-            o = o / o[:, :, :, hd:]
+            o = o / o[:, hd:]
         o = o.reshape(b, 2, 2 * hs * r, n).transpose(2, 3).reshape(b * p * n, hs * r)   # tokens again
         if exp_form:
             return torch.matmul(o, self.out_ones) if residual is None else torch.addmm(residual, o, self.out_ones)

@@ -295,7 +295,7 @@ def test_patch_tokens_order_and_inverse():
     assert torch.equal(patch_sequences(tokens, 2), unfold_patches(x))
 
 
-@pytest.mark.parametrize("budget", [None, 4608, 2304, 1000])   # 1, 2 and 4 chunks with Exp; 4 with Softmax
+@pytest.mark.parametrize("budget", [None, 4608, 2304, 1000])   # 1, 2 and 4 chunks (4 at 1000 too)
 @pytest.mark.parametrize("well_conditioned", [True, False])     # v's ones row from the Gemm / from a Pad
 def test_token_attention_is_exact_in_every_chunking_and_form(monkeypatch, budget, well_conditioned):
     from meter_edge import export_modules
@@ -316,8 +316,7 @@ def test_token_attention_is_exact_in_every_chunking_and_form(monkeypatch, budget
         assert (a.v_ones is not None) == well_conditioned
         chunks = attention_chunks(4, 12, export_modules.ATTENTION_CHUNK_BYTES // 4)
         assert chunks == {None: 1, 4608: 2, 2304: 4, 1000: 4}[budget]
-        exp_form = a.exp_form_safe(12) and 4 // chunks * 4 * 144 * 4 <= export_modules.ATTENTION_CHUNK_BYTES
-        assert exp_form == (budget != 1000)
+        assert a.exp_form_safe(12)
         torch.testing.assert_close(fast(patch_tokens(seq), 2), patch_tokens(then(t(seq))), rtol=1e-12, atol=1e-12)
 
 
@@ -487,13 +486,27 @@ def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported)
     assert unfold not in perms(opt.path) and fold not in perms(opt.path)
     # token-major unfold/fold (export_modules "tokens"): NCHW <-> NHWC permutes (folded into
     # onnxruntime's NCHWc reorders) and one Transpose of image rows each way; in the attention,
-    # q/k/v to channel-major and back (2-D transposes of whole (N, rows) blocks) and k^T for
-    # QK^T (onnxruntime folds it into the MatMul); nothing 6-D
+    # q/k/v to channel-major and back (2-D transposes of whole (N, rows) blocks), q^T and v^T
+    # for the attention MatMuls, and their (N, rows) outputs back to channel-major; nothing 6-D
     assert perms(opt.path).count([0, 2, 3, 1]) == 3 and perms(opt.path).count([0, 3, 1, 2]) == 3
     assert perms(opt.path).count([0, 2, 1, 3]) == 6               # unfold and fold rows
     assert perms(opt.path).count([0, 1, 3, 2]) == 6               # q/k/v in, attention out
-    assert perms(opt.path).count([0, 1, 2, 4, 3]) == 3            # k^T
+    assert perms(opt.path).count([0, 1, 2, 4, 3]) == 9            # q^T, v^T, attention outputs
     assert all(len(p) <= 5 for p in perms(opt.path))
+    # onnxruntime folds q^T and v^T into its MatMuls (scores as A, v transposed as B), so only
+    # the output Transpose stays, and no Div broadcasts along the innermost axis
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.optimized_model_filepath = str(opt.path.with_suffix(".ort.onnx"))
+    ort.InferenceSession(str(opt.path), so, providers=["CPUExecutionProvider"])
+    o = onnx.load(so.optimized_model_filepath)
+    fused = [{a.name: a.i for a in n.attribute if a.name in ("transA", "transB")} for n in o.graph.node
+             if n.op_type == "FusedMatMul"]
+    assert sorted(map(sorted, map(dict.items, fused))) == sorted([[("transA", 1), ("transB", 0)],
+                                                                  [("transA", 0), ("transB", 1)]] * 3)
+    perms5 = [n for n in o.graph.node if n.op_type == "Transpose" and len(n.attribute[0].ints) == 5]
+    assert len(perms5) == 3
     # 2-D token Linears as Gemm, 4 per block: to_out (+ residual as C), the MLP's first Linear (no
     # C: its bias is folded into the LayerNorm; a Gemm so that onnxruntime fuses its ReLU), and
     # conv3 folded into the MLP's second (two Gemms). q, k and v (bias folded too) are one MatMul.
@@ -510,15 +523,16 @@ def test_large_attention_is_chunked_in_the_export(tmp_path):
     assert r.ops["Exp"] == 4 + 1 + 1 and r.ops["Concat"] == 1 and "Softmax" not in r.ops
 
 
-def test_attention_keeps_softmax_where_a_chunk_outgrows_the_cache(tmp_path, monkeypatch):
-    # the Exp form only where a chunk's scores fit ATTENTION_CHUNK_BYTES (at KITTI's 192x636 block
-    # 1 does not); shrink the limit so that block 1 of a 64x64 export (16 tokens) is over it
+def test_exp_attention_also_where_a_chunk_outgrows_the_cache(tmp_path, monkeypatch):
+    # the scores are the A operand (not packed), so the Exp form pays in every chunk size (KITTI's
+    # 192x636 block 1: 3.7 MB chunks); shrink the limit so that block 1 of a 64x64 export (16
+    # tokens) needs 4 chunks over it
     from meter_edge import export_modules
 
     monkeypatch.setattr(export_modules, "ATTENTION_CHUNK_BYTES", 2048)
     r = export_onnx("xxs", output=tmp_path / "s.onnx", weights=str(NYU_XXS), input_size=(64, 64))
     assert r.gate.passed
-    assert r.ops["Softmax"] == 4 and r.ops["Exp"] == 2                  # block 1 in 4 chunks; 2 and 3 Exp
+    assert "Softmax" not in r.ops and r.ops["Exp"] == 4 + 1 + 1           # block 1 in 4 chunks
 
 
 def _precision_of(model, op_type):
