@@ -12,11 +12,12 @@ builds, from a loaded METER, modules that compute the same function with a bette
   * LayerNorm stays fusable, and absorbs the biases of the Linears after it
     (:func:`fold_layernorm_bias`): q, k, v and the MLP's first Linear have no bias.
   * q, k and v come from one Gemm (the scale in the q rows) and one 2-D Transpose to
-    channel-major (B, 4, rows, N), whose pieces the attention MatMuls take as they are.
+    channel-major (B, 4, rows, N), whose pieces the attention MatMuls take as they are. The
+    scores are both MatMuls' A operand (queries x keys), so only the small v gets packed.
   * Softmax becomes Exp where :func:`attention_bounds` proves every score small enough for
-    float32 (all official checkpoints): scores are computed transposed, a ones row in v gives
-    the denominators, and the normalized ones row carries to_out's bias; the residual Add is
-    the to_out Gemm's C (:class:`TokenAttention`).
+    float32 (all official checkpoints): a ones row in v gives the denominators, and the
+    normalized ones row carries to_out's bias; the residual Add is the to_out Gemm's C
+    (:class:`TokenAttention`).
   * conv3 (1x1, BN) is folded with the MLP's second Linear and its residual Add into two
     Gemms (:class:`TokenTransformer` ``then``).
   * Large attention scores are computed in L2-sized chunks.
@@ -99,9 +100,9 @@ class FastTransformer(nn.Module):
 
 # Attention scores larger than this (bytes per image) are computed in chunks of patch offsets
 # (each with all its heads), so that a chunk's scores stay in a core's L2 cache between the
-# QK^T MatMul, the Softmax and the attn @ V MatMul (measured: 4 chunks of METER-XXS's
-# 192-token block 1 saved 1-3 % of the whole graph on a 2 MiB-L2 core;
-# benchmarks/export_speed.md).
+# QK^T MatMul, the Exp (or Softmax) and the attn @ V MatMul (measured: 4 chunks of
+# METER-XXS's 192-token block 1 saved 1-3 % of the whole graph on a 2 MiB-L2 core, and with
+# the scores as the A operand 4 chunks still beat 1 or 2 by 2-3 %; benchmarks/export_speed.md).
 ATTENTION_CHUNK_BYTES = 1 << 20
 
 
