@@ -295,7 +295,7 @@ class TokenAttention(nn.Module):
                 a = torch.exp(s)
             else:
                 a = torch.softmax(s, dim=-1)
-            # the scores as the A operand: MLAS packs only the small (v | 1)^T
+            # the scores as the A operand: MLAS packs only the small v^T (with its ones row)
             outs.append(torch.matmul(a, vc.transpose(-1, -2)))          # (.., queries, r)
         o = torch.cat(outs, dim=1) if len(outs) > 1 else outs[0]         # (B, 4, heads, N, r)
         r = o.shape[-1]

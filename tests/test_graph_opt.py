@@ -461,7 +461,7 @@ def test_opset13_graphs_use_only_ops_tensorrt_82_parses(exported, kind):
                 assert all(a.name != "output_padding" for a in n.attribute)
 
 
-def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported):
+def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported, tmp_path):
     opt, plain = exported["optimized"], exported["plain"]
     assert opt.ops["Conv"] < plain.ops["Conv"]                # 3x3 -> 1x1 pairs folded
     # every Concat -> Conv is split (NCHWc-aligned) or gone (the last up block runs in phase
@@ -494,11 +494,12 @@ def test_optimized_graph_has_fewer_convs_and_no_unfold_fold_transposes(exported)
     assert perms(opt.path).count([0, 1, 2, 4, 3]) == 9            # q^T, v^T, attention outputs
     assert all(len(p) <= 5 for p in perms(opt.path))
     # onnxruntime folds q^T and v^T into its MatMuls (scores as A, v transposed as B), so only
-    # the output Transpose stays, and no Div broadcasts along the innermost axis
+    # the output Transposes stay (ahead of the Div, so its denominators broadcast along a
+    # middle axis)
     import onnxruntime as ort
 
     so = ort.SessionOptions()
-    so.optimized_model_filepath = str(opt.path.with_suffix(".ort.onnx"))
+    so.optimized_model_filepath = str(tmp_path / "ort_optimized.onnx")
     ort.InferenceSession(str(opt.path), so, providers=["CPUExecutionProvider"])
     o = onnx.load(so.optimized_model_filepath)
     fused = [{a.name: a.i for a in n.attribute if a.name in ("transA", "transB")} for n in o.graph.node
