@@ -573,11 +573,11 @@ def model_facts(card, path: Optional[Path], variant: Optional[str], dataset: Opt
     """
     variant = variant or (card.variant if card is not None else None)
     dataset = dataset or (card.dataset if card is not None else None)
-    out = {"path": str(path) if path else None, "bytes": path.stat().st_size if path else None,
+    out = {"path": str(path) if path else None,
            "variant": variant, "dataset": dataset, "input_size": list(size) if size else None,
            "precision": precision if precision is not None else (card.precision if card is not None else None),
-           "weights": weights_label or (card.checkpoint if card is not None and card.checkpoint else None),
-           "params": None, "macs_g": None, "macs_paper_g": None, "macs_source": None}
+           "checkpoint": weights_label or (card.checkpoint if card is not None and card.checkpoint else None),
+           "bytes": path.stat().st_size if path else None, "params": None, "macs_g": None, "macs_paper_g": None, "macs_source": None}
     if variant is None or size is None:
         return out
     import importlib.util

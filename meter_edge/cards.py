@@ -133,6 +133,12 @@ class ModelCard:
         stem = self.checkpoint.rsplit("/", 1)[-1].split(".", 1)[0]
         return "_" + (re.sub(r"[^A-Za-z0-9]+", "-", stem).strip("-")[:40] or "custom")
 
+    def summary(self, path: Any = None) -> Dict[str, Any]:
+        """The keys every command's JSON ``model`` object starts with (infer, bench, eval): the
+        model file (None for a PyTorch run) and what this card says it is."""
+        return {"path": str(path) if path else None, "variant": self.variant, "dataset": self.dataset,
+                "input_size": list(self.input_size), "precision": self.precision, "checkpoint": self.checkpoint}
+
     @property
     def depth_cap_units(self) -> float:
         return self.depth_cap_m / self.metres_per_unit

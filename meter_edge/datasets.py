@@ -450,7 +450,8 @@ class NYUMatDataset(DepthDataset):
 
     ``index_file`` picks a subset: a text file of 1-based indices (:func:`read_index_file`), e.g.
     the 654 official test images of splits.mat's ``testNdxs``; ``indices`` does the same from
-    Python with 0-based indices. Names are the 0-based index, "%05d". h5py stores the MATLAB
+    Python with 0-based indices. Names are the image's MATLAB number (1-based, as splits.mat and
+    ``--indices`` count), "%05d": image 1 is "00001". h5py stores the MATLAB
     arrays transposed: images (N, 3, W, H) uint8, depths (N, W, H) float32 metres. The default
     evaluation crop is Eigen's "nyu" crop (the labelled frames' border has no measured depth).
     """
@@ -498,7 +499,7 @@ class NYUMatDataset(DepthDataset):
         if bad:
             raise DataError("index %d is outside %s's %d images" % (bad[0], path, n))
         self.pairs = idx
-        self.names = ["%05d" % i for i in idx]
+        self.names = ["%05d" % (i + 1) for i in idx]
         if not self.pairs:
             raise _no_pairs(path, "at least one image")
         self._h5 = None

@@ -308,10 +308,9 @@ def evaluate_model(data: Union[str, Path], format: str, *, model: Optional[Union
                             % (weights, card.dataset))
     if getattr(predictor, "provider_note", None):
         report.notes.insert(0, predictor.provider_note)
-    report.model = {"source": predictor.source, "runtime": "onnxruntime" if model is not None else "torch",
-                    "variant": card.variant, "dataset": card.dataset, "checkpoint": card.checkpoint,
-                    "input_size": list(card.input_size), "normalization": card.normalization,
-                    "output_unit": card.output_unit}
+    report.model = dict(card.summary(model), source=predictor.source,
+                        runtime="onnxruntime" if model is not None else "torch",
+                        normalization=card.normalization, output_unit=card.output_unit)
     report.paper = paper_accuracy(card.variant, card.dataset)
     report.paper_test_set = PAPER_TEST_SETS.get(card.dataset)
     return report

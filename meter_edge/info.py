@@ -29,11 +29,11 @@ def model_info(variant: str, dataset: str = "nyu", input_size: Optional[Union[st
         "output_size": list(output_size(size)),
         "output_unit": d.output_unit,
         "params": count_trainable_params(model),
-        "paper_params_m": PAPER_PARAMS_M.get(v.name),
+        "paper_table_params_m": PAPER_PARAMS_M.get(v.name),
         "macs_paper_g": round(report.macs_paper / 1e9, 4),
         "macs_g": round(report.macs / 1e9, 4),
         "macs_conv_linear_g": round(sum(r.macs for r in report.layers if r.kind != "AttentionMatmul") / 1e9, 4),
-        "paper_macs_g": paper_macs,
+        "paper_table_macs_g": paper_macs,
     }
     if layers:
         out["layers"] = [{"name": r.name, "kind": r.kind, "output_shape": list(r.output_shape), "params": r.params,

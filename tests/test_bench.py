@@ -88,7 +88,7 @@ def test_default_is_xxs_exported_once_into_the_cache(meter_home):
     path = Path(r.model["path"])
     assert path.parent == Path(str(meter_home)) / "models"
     assert path.name == "meter_xxs_nyu_192x256_fp32_random_x%s.onnx" % exporter_fingerprint()
-    assert r.model["weights"] == "random init" and r.paper_fps == 23.2 and r.input_shape == [1, 3, 192, 256]
+    assert r.model["checkpoint"] == "random init" and r.paper_fps == 23.2 and r.input_shape == [1, 3, 192, 256]
     assert r.paper_power == "5 W" and r.to_dict()["paper_power"] == "5 W"  # the Nano's power as the paper lists it
     assert "paper_power_mode" not in r.to_dict()
     assert r.within_budget and r.torch_in_process is False
@@ -127,7 +127,7 @@ def test_official_weights_bring_their_own_dataset(weights_home):
     # refusal "pass --dataset kitti, or leave --dataset out" (it was left out).
     r = run_benchmark("jetson-nano", variant="xxs", weights="kitti-xxs", input_size="64x64", runs=1, warmup=0)
     assert r.backend == "onnxruntime" and r.input_shape == [1, 3, 64, 64]
-    assert (r.model["variant"], r.model["dataset"], r.model["weights"]) == ("xxs", "kitti", "kitti-xxs")
+    assert (r.model["variant"], r.model["dataset"], r.model["checkpoint"]) == ("xxs", "kitti", "kitti-xxs")
     assert Path(r.model["path"]).name.startswith("meter_xxs_kitti_64x64_fp32_kitti-xxs_x")
     assert r.paper_fps is None  # not the paper's KITTI size
     with pytest.raises(UsageError, match=r"kitti-xxs is the official kitti-xxs checkpoint \(dataset kitti\): "
@@ -162,7 +162,7 @@ def test_a_trained_checkpoint_brings_its_card_to_bench(tmp_path):
         input_size=(64, 128), checkpoint=str(ck), checkpoint_sha256=sha256_file(ck)).to_json())
     r = run_benchmark("host", weights=str(ck), backend="torch", runs=1, warmup=0)
     assert r.input_shape == [1, 3, 64, 128] and (r.model["variant"], r.model["dataset"]) == ("test", "kitti")
-    assert r.model["weights"] == str(ck)
+    assert r.model["checkpoint"] == str(ck)
     o = run_benchmark("host", weights=str(ck), runs=1, warmup=0)
     assert o.input_shape == [1, 3, 64, 128] and (o.model["variant"], o.model["dataset"]) == ("test", "kitti")
     assert Path(o.model["path"]).name.startswith("meter_test_kitti_64x128_fp32_w%s" % sha256_file(ck)[:12])
@@ -277,7 +277,7 @@ def test_model_facts_of_an_onnx_file_come_from_the_tables():
 
     card = official_card("xxs", "kitti").with_overrides(precision="fp16")
     f = model_facts(card, None, None, None, (192, 636), None)       # count=False: never imports torch
-    assert (f["variant"], f["dataset"], f["precision"], f["weights"]) == ("xxs", "kitti", "fp16", "kitti-xxs")
+    assert (f["variant"], f["dataset"], f["precision"], f["checkpoint"]) == ("xxs", "kitti", "fp16", "kitti-xxs")
     assert f["params"] == 713_464 and f["macs_paper_g"] == 0.464 and f["macs_g"] is None
     assert f["macs_source"].startswith("paper table")
     off = model_facts(card, None, None, None, (128, 160), None)      # off the paper's size: no MAC figure

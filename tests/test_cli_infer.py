@@ -109,6 +109,26 @@ def test_json_report(nyu_xxs_onnx, tmp_path):
     assert tuple(color[r0, c0]) == (240, 249, 33)
 
 
+def test_infer_bench_and_eval_describe_the_model_alike(nyu_xxs_onnx, tmp_path):
+    """Scripts read `model` the same way from every command's --json: one object whose first keys
+    come from the card (ModelCard.summary), each command adding its own after them."""
+    core = {"path": str(nyu_xxs_onnx), "variant": "xxs", "dataset": "nyu", "input_size": [192, 256],
+            "precision": "fp32", "checkpoint": "nyu-xxs"}
+    runs = {
+        "infer": ["infer", str(IMG1), "--model", str(nyu_xxs_onnx), "-o", str(tmp_path / "o"), "--threads", "1"],
+        "bench": ["bench", "--profile", "host", "--model", str(nyu_xxs_onnx), "--runs", "2", "--warmup", "1",
+                  "--threads", "1"],
+        "eval": ["eval", "--data", str(DATA / "rgbd" / "tum"), "--format", "tum", "--model", str(nyu_xxs_onnx),
+                 "--threads", "1"],
+    }
+    for name, args in runs.items():
+        r = runner.invoke(app, args + ["--json"])
+        assert r.exit_code == 0, (name, r.output)
+        model = json.loads(r.stdout)["model"]
+        assert {k: model[k] for k in core} == core, name
+        assert list(model)[:len(core)] == list(core), name
+
+
 def test_side_by_side_and_pointcloud(nyu_xxs_onnx, tmp_path):
     out = tmp_path / "out"
     r = infer(IMG1, "--model", nyu_xxs_onnx, "-o", out, "--side-by-side", "--pointcloud", "--ply-stride", "2")

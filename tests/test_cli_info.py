@@ -18,6 +18,8 @@ def test_info_json_keys_and_values():
     assert d["params"] == 713_464
     assert d["macs_paper_g"] == pytest.approx(0.186, rel=2e-3)
     assert d["macs_g"] > d["macs_conv_linear_g"] == pytest.approx(0.213, abs=1e-3)
+    # the paper's own table, beside our count in its convention
+    assert (d["paper_table_macs_g"], d["paper_table_params_m"]) == (0.186, 0.71)
 
 
 def test_info_kitti_and_layers():

@@ -146,7 +146,7 @@ def test_nyu_mat_through_h5py(tmp_path):
     np.testing.assert_array_equal(ds[1].rgb, rgb[1])
     np.testing.assert_array_equal(ds[1].depth_m, depth[1])
     sub = open_dataset(tmp_path / "nyu_depth_v2_labeled.mat", "nyu-mat", indices=[1])
-    assert len(sub) == 1 and sub.names == ["00001"]
+    assert len(sub) == 1 and sub.names == ["00002"]                # named as MATLAB counts: image 2
     with pytest.raises(DataError, match="index 5 is outside"):
         open_dataset(tmp_path, "nyu-mat", indices=[5])
     (tmp_path / "other.mat").write_bytes(b"MATLAB 5.0 not hdf5")
@@ -372,7 +372,7 @@ def test_nyu_index_file_is_one_based_like_splits_mat(tmp_path):
     idx = tmp_path / "test_idx.txt"
     idx.write_text("# testNdxs\n3\n1.0, 2\n")                 # 1-based; scipy prints MATLAB's doubles as 1.0
     ds = open_dataset(tmp_path, "nyu-mat", index_file=idx)
-    assert ds.names == ["00002", "00000", "00001"] and ds.default_crop == "nyu"
+    assert ds.names == ["00003", "00001", "00002"] and ds.default_crop == "nyu"   # the file's own numbers
     np.testing.assert_array_equal(ds[0].depth_m, depth[2])
     cases = [("4\n", "%s lists index 4, outside %s's 3 images (1-based: 1..3)"
               % (idx, tmp_path / "nyu_depth_v2_labeled.mat")),

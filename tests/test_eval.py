@@ -331,7 +331,7 @@ def test_nyu_mat_indices_and_the_nyu_crop_by_default(nyu_onnx, tmp_path):
     r = runner.invoke(app, base + ["--indices", str(idx)])
     assert r.exit_code == 0, r.output
     rep = json.loads(r.stdout)
-    assert [row["name"] for row in rep["per_image"]] == ["00000", "00002"] and rep["evaluated"] == 2
+    assert [row["name"] for row in rep["per_image"]] == ["00001", "00003"] and rep["evaluated"] == 2
     assert rep["protocol"]["crop"] == "nyu"
     rows, cols = range(int(45 / 480 * 48), int(471 / 480 * 48)), range(int(41 / 640 * 64), int(601 / 640 * 64))
     assert rep["per_image"][0]["valid_pixels"] == len(rows) * len(cols) == 43 * 56

@@ -38,7 +38,7 @@ def register(app: typer.Typer) -> None:
         typer.echo("  output           %d x %d, 1 channel, %s" % (oh, ow, report["output_unit"]))
         typer.echo("  parameters       %s trainable" % format(report["params"], ","))
         typer.echo("  MACs (paper)     %.3f G   (paper's table: %s)" % (
-            report["macs_paper_g"], "%.3f G" % report["paper_macs_g"] if report["paper_macs_g"] else "n/a"))
+            report["macs_paper_g"], "%.3f G" % report["paper_table_macs_g"] if report["paper_table_macs_g"] else "n/a"))
         typer.echo("  MACs (true)      %.3f G   (conv + linear x tokens + attention matmuls)" % report["macs_g"])
         if layers:
             typer.echo("")

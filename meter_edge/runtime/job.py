@@ -79,7 +79,7 @@ class InferOutcome:
     def to_dict(self) -> Dict[str, Any]:
         d = self.report.to_dict()
         note = getattr(self.estimator.runner, "provider_note", None)
-        d.update({"model": str(self.estimator.model_path), "providers": self.estimator.providers,
+        d.update({"model": self.estimator.card.summary(self.estimator.model_path), "providers": self.estimator.providers,
                   "notes": [note] if note else [], "card": self.estimator.card.to_dict(),
                   "exit_code": self.exit_code})
         return d
