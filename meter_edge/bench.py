@@ -251,22 +251,9 @@ def run_benchmark(profile: Union[str, Path, Profile] = "host", *, model: Optiona
     """
     prof = load_profile(profile)
     runs, warmup = _check_counts(runs, warmup)
-    budget = prof.memory_budget_mb if memory_budget_mb is None else int(memory_budget_mb)
-    if budget < 1:
-        raise UsageError("memory budget must be a positive number of MB, got %d" % budget)
-    if model is not None and variant is not None:
-        raise UsageError("give either --model PATH or --variant/--dataset, not both")
-    if model is not None and backend != "torch":
-        for flag, value in (("--dataset", dataset), ("--weights", weights), ("--input-size", input_size)):
-            if value is not None:
-                raise UsageError("%s applies to --variant (or --backend torch); the ONNX file of --model runs as "
-                                 "exported, with its own card: leave out %s" % (flag, flag))
-    if overwrite and output is None:
-        raise UsageError("--overwrite replaces the --output report, but no --output is given: pass --output FILE "
-                         "or leave out --overwrite")
-    out_path = None  # type: Optional[Path]
-    if output is not None:  # before anything runs: never a refused path after the measurement
-        out_path = check_output_file(output, overwrite=overwrite, option="--output", example="bench.json")
+    budget = _check_budget(prof, memory_budget_mb)
+    _check_model_options(model, variant, dataset, weights, input_size, backend)
+    out_path = _check_output(output, overwrite)  # before anything runs: never a refused path after the measurement
 
     device = detect_jetson()
     on_board = bool(device) and prof.is_jetson and prof.matches_device(device)
@@ -394,6 +381,36 @@ def _check_counts(runs: int, warmup: int) -> Tuple[int, int]:
     if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
         raise UsageError("--warmup must be 0 or more, got %r" % (warmup,))
     return runs, warmup
+
+
+def _check_budget(prof: Profile, memory_budget_mb: Optional[int]) -> int:
+    """The run's memory budget in MB: ``memory_budget_mb``, default the profile's; refused unless positive."""
+    budget = prof.memory_budget_mb if memory_budget_mb is None else int(memory_budget_mb)
+    if budget < 1:
+        raise UsageError("memory budget must be a positive number of MB, got %d" % budget)
+    return budget
+
+
+def _check_model_options(model: Optional[Union[str, Path]], variant: Optional[str], dataset: Optional[str],
+                         weights: Optional[str], input_size: Any, backend: str) -> None:
+    """Refuse --model together with --variant, or with the options that only a variant (or torch) uses."""
+    if model is not None and variant is not None:
+        raise UsageError("give either --model PATH or --variant/--dataset, not both")
+    if model is not None and backend != "torch":
+        for flag, value in (("--dataset", dataset), ("--weights", weights), ("--input-size", input_size)):
+            if value is not None:
+                raise UsageError("%s applies to --variant (or --backend torch); the ONNX file of --model runs as "
+                                 "exported, with its own card: leave out %s" % (flag, flag))
+
+
+def _check_output(output: Optional[Union[str, Path]], overwrite: bool) -> Optional[Path]:
+    """The checked --output path of the JSON report, or None without one."""
+    if overwrite and output is None:
+        raise UsageError("--overwrite replaces the --output report, but no --output is given: pass --output FILE "
+                         "or leave out --overwrite")
+    if output is None:
+        return None
+    return check_output_file(output, overwrite=overwrite, option="--output", example="bench.json")
 
 
 def _choose_precision(prof: Profile, choice: BackendChoice, precision: Optional[str],
