@@ -257,23 +257,8 @@ def run_benchmark(profile: Union[str, Path, Profile] = "host", *, model: Optiona
 
     device = detect_jetson()
     on_board = bool(device) and prof.is_jetson and prof.matches_device(device)
-    ort_providers = _ort_providers()
-    from .runtime.tensorrt import tensorrt_available
-
-    choice = choose_backend(backend, on_jetson=bool(device), tensorrt_importable=tensorrt_available(),
-                            ort_providers=ort_providers)
-    avail = available_cores()
-    if choice.backend == "tensorrt":  # the GPU engine has no CPU thread count: threads is None in the report
-        if threads is not None:
-            raise UsageError("--threads sets the CPU threads of onnxruntime or torch; TensorRT (--backend %s) runs "
-                             "on the GPU: leave out --threads, or pass --backend onnxruntime" % backend)
-        n_threads = None  # type: Optional[int]
-    elif threads is not None:
-        from .runtime.backends import check_threads
-
-        n_threads = check_threads(threads)
-    else:
-        n_threads = emulation_threads(prof.cpu_cores, avail)
+    choice = _backend_here(backend, device)
+    n_threads = _run_threads(prof, choice, threads, backend)
 
     # The model: an ONNX file (with its card) for onnxruntime/tensorrt; a variant for torch.
     card = None
@@ -411,6 +396,30 @@ def _check_output(output: Optional[Union[str, Path]], overwrite: bool) -> Option
     if output is None:
         return None
     return check_output_file(output, overwrite=overwrite, option="--output", example="bench.json")
+
+
+def _backend_here(requested: str, device: Optional[str]) -> BackendChoice:
+    """:func:`choose_backend` for this machine (``device``: its Jetson model, None on a host)."""
+    ort_providers = _ort_providers()
+    from .runtime.tensorrt import tensorrt_available
+
+    return choose_backend(requested, on_jetson=bool(device), tensorrt_importable=tensorrt_available(),
+                          ort_providers=ort_providers)
+
+
+def _run_threads(prof: Profile, choice: BackendChoice, threads: Optional[int], requested: str) -> Optional[int]:
+    """The run's intra-op CPU threads: ``threads``, default min(profile cores, available); None on TensorRT."""
+    avail = available_cores()
+    if choice.backend == "tensorrt":  # the GPU engine has no CPU thread count: threads is None in the report
+        if threads is not None:
+            raise UsageError("--threads sets the CPU threads of onnxruntime or torch; TensorRT (--backend %s) runs "
+                             "on the GPU: leave out --threads, or pass --backend onnxruntime" % requested)
+        return None
+    if threads is not None:
+        from .runtime.backends import check_threads
+
+        return check_threads(threads)
+    return emulation_threads(prof.cpu_cores, avail)
 
 
 def _choose_precision(prof: Profile, choice: BackendChoice, precision: Optional[str],
