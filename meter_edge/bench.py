@@ -260,45 +260,11 @@ def run_benchmark(profile: Union[str, Path, Profile] = "host", *, model: Optiona
     choice = _backend_here(backend, device)
     n_threads = _run_threads(prof, choice, threads, backend)
 
-    # The model: an ONNX file (with its card) for onnxruntime/tensorrt; a variant for torch.
-    card = None
-    path = None  # type: Optional[Path]
-    weights_label = None
-    if model is not None:
-        path = Path(model).expanduser()
-        if not path.is_file():
-            raise InputError("model %s does not exist: export one with `meter-edge export`, or pass --variant" % path)
-        card = _read_card(path)
-        model_precision = card.precision if card is not None else None  # type: Optional[str]
-    else:
-        model_precision = "fp32"  # bench exports --variant in fp32
-    # The weights' own card (official, or the one `meter-edge train` wrote beside them) says the
-    # variant, dataset and input size; --variant/--dataset only have to agree with it.
-    wcard = _weights_card(weights, variant if model is None else (card.variant if card is not None else None),
-                          dataset, known=model is None or card is not None)
-    if wcard is not None:
-        dataset = wcard.dataset
-        if model is None:
-            variant = wcard.variant
-            if input_size is None:
-                input_size = tuple(wcard.input_size)
-    if model is None and variant is None:
-        variant = DEFAULT_VARIANT  # the paper's Jetson headline model
-    prec = _choose_precision(prof, choice, precision, model_precision)
-    if choice.backend == "torch":
-        torch_variant, dataset, torch_weights, weights_label, size = _torch_model_args(card, variant, dataset,
-                                                                                       weights, input_size)
-    else:
-        torch_variant = torch_weights = None
-        if path is None:
-            path, weights_label = export_for_bench(variant, dataset or DEFAULT_DATASET, weights=weights,
-                                                   input_size=input_size)
-            card = _read_card(path)
-        size = tuple(card.input_size) if card is not None else None
-    # MACs are counted (a PyTorch forward pass) only where this process needs torch anyway: the
-    # torch backend, or --variant (exported here). An ONNX file keeps the device path torch-free.
-    facts = model_facts(card, path, torch_variant, dataset, size, weights_label,
-                        count=choice.backend == "torch" or model is None, precision=model_precision)
+    target = _open_model(model, variant, dataset, weights, input_size)
+    prec = _choose_precision(prof, choice, precision, target.precision)
+    _prepare_model(target, choice)
+    path, size, facts = target.path, target.size, target.facts
+    torch_variant, torch_weights = target.torch_variant, target.torch_weights
 
     workspace = None
     if choice.backend == "tensorrt" or TRT_EP in choice.providers:
@@ -358,6 +324,76 @@ def run_benchmark(profile: Union[str, Path, Profile] = "host", *, model: Optiona
     if out_path is not None:
         write_report(report, out_path, overwrite=overwrite)
     return report
+
+
+@dataclass
+class _BenchModel:
+    """The model one benchmark runs: what was asked for, then what the measuring process loads."""
+
+    from_variant: bool  # no --model: the variant is exported here (or built by the torch backend)
+    variant: Optional[str]
+    dataset: Optional[str]
+    weights: Optional[str]
+    input_size: Any
+    path: Optional[Path] = None  # the ONNX file (None for the torch backend without --model)
+    card: Any = None  # its model card, None for a file without one
+    precision: Optional[str] = None  # the model card's (fp32 for a --variant export)
+    torch_variant: Optional[str] = None
+    torch_weights: Optional[str] = None
+    weights_label: Optional[str] = None
+    size: Optional[Tuple[int, ...]] = None
+    facts: Dict[str, Any] = field(default_factory=dict)
+
+
+def _open_model(model: Optional[Union[str, Path]], variant: Optional[str], dataset: Optional[str],
+                weights: Optional[str], input_size: Any) -> _BenchModel:
+    """The model asked for: the --model file and its card, or the variant; settled by the weights' card."""
+    # The model: an ONNX file (with its card) for onnxruntime/tensorrt; a variant for torch.
+    target = _BenchModel(from_variant=model is None, variant=variant, dataset=dataset, weights=weights,
+                         input_size=input_size)
+    card = None
+    if model is not None:
+        path = Path(model).expanduser()
+        if not path.is_file():
+            raise InputError("model %s does not exist: export one with `meter-edge export`, or pass --variant" % path)
+        target.path = path
+        target.card = card = _read_card(path)
+        target.precision = card.precision if card is not None else None
+    else:
+        target.precision = "fp32"  # bench exports --variant in fp32
+    # The weights' own card (official, or the one `meter-edge train` wrote beside them) says the
+    # variant, dataset and input size; --variant/--dataset only have to agree with it.
+    wcard = _weights_card(weights, variant if model is None else (card.variant if card is not None else None),
+                          dataset, known=model is None or card is not None)
+    if wcard is not None:
+        target.dataset = wcard.dataset
+        if model is None:
+            target.variant = wcard.variant
+            if input_size is None:
+                target.input_size = tuple(wcard.input_size)
+    if model is None and target.variant is None:
+        target.variant = DEFAULT_VARIANT  # the paper's Jetson headline model
+    return target
+
+
+def _prepare_model(target: _BenchModel, choice: BackendChoice) -> None:
+    """Settle what ``choice`` loads (torch's variant, or the ONNX file, exported for a variant) and the facts."""
+    if choice.backend == "torch":
+        (target.torch_variant, target.dataset, target.torch_weights, target.weights_label,
+         target.size) = _torch_model_args(target.card, target.variant, target.dataset, target.weights,
+                                          target.input_size)
+    else:
+        if target.path is None:
+            target.path, target.weights_label = export_for_bench(
+                target.variant, target.dataset or DEFAULT_DATASET, weights=target.weights,
+                input_size=target.input_size)
+            target.card = _read_card(target.path)
+        target.size = tuple(target.card.input_size) if target.card is not None else None
+    # MACs are counted (a PyTorch forward pass) only where this process needs torch anyway: the
+    # torch backend, or --variant (exported here). An ONNX file keeps the device path torch-free.
+    target.facts = model_facts(target.card, target.path, target.torch_variant, target.dataset, target.size,
+                               target.weights_label, count=choice.backend == "torch" or target.from_variant,
+                               precision=target.precision)
 
 
 def _check_counts(runs: int, warmup: int) -> Tuple[int, int]:
