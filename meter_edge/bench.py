@@ -263,67 +263,77 @@ def run_benchmark(profile: Union[str, Path, Profile] = "host", *, model: Optiona
     target = _open_model(model, variant, dataset, weights, input_size)
     prec = _choose_precision(prof, choice, precision, target.precision)
     _prepare_model(target, choice)
-    path, size, facts = target.path, target.size, target.facts
-    torch_variant, torch_weights = target.torch_variant, target.torch_weights
-
-    workspace = None
-    if choice.backend == "tensorrt" or TRT_EP in choice.providers:
-        from .runtime.tensorrt import default_workspace
-
-        workspace = default_workspace(budget)  # a quarter of the budget, the same rule as infer's default
-    spec = {
-        "backend": choice.backend, "providers": list(choice.providers), "model": str(path) if path else None,
-        "variant": torch_variant, "weights": torch_weights, "input_size": list(size) if size else None,
-        "precision": prec, "threads": n_threads, "runs": runs, "warmup": warmup, "budget_mb": budget,
-        "workspace": workspace, "cache_dir": str(cache_dir) if cache_dir else None, "profile_name": prof.name,
-    }
-    result = _run_child(spec, timeout_s)
-    stats = latency_stats(result["latencies_ms"])
-    variant_name = facts.get("variant")
-    ds_name = facts.get("dataset")
-    paper = None
-    if variant_name and ds_name and size is not None and _is_paper_size(ds_name, size):
-        paper = prof.paper_fps(variant_name, ds_name)
-    trtexec = None
-    if prof.is_jetson and path is not None:
-        from .runtime.tensorrt import default_workspace, trtexec_command
-
-        ws = workspace if workspace is not None else default_workspace(budget)
-        # TensorRT's precision on the board (the run's own when this is TensorRT), also beside an emulation.
-        trtexec = " ".join(trtexec_command(path, precision=tensorrt_precision(prof, precision), workspace=ws,
-                                           tensorrt_version=prof.tensorrt, iterations=runs))
-    emulated = not on_board
-    if emulated:
-        if prof.is_jetson:
-            cores = ("%d of its %d cores" % (n_threads, prof.cpu_cores) if n_threads is not None else
-                     "this machine's GPU, not its own")
-            note = ("%s: %s on %s, emulating %s (%s, %d MB budget); the paper's fps is PyTorch on "
-                    "the board's GPU" % (HOST_NOTE, _backend_label(choice), _host_label(device), prof.name,
-                                         cores, budget))
-        else:
-            note = "%s: %s on %s" % (HOST_NOTE, _backend_label(choice), _host_label(device))
-    else:
-        note = "measured on the device (%s) with %s" % (device, _backend_label(choice))
-    peak = float(result["peak_rss_mb"])
-    nvmap = result.get("nvmap_mb")
-    report = BenchReport(
-        profile=prof.name, profile_kind=prof.kind, device=_host_label(device), emulated=emulated, note=note,
-        backend=choice.backend, backend_reason=choice.reason,
-        providers=list(result.get("providers") or choice.providers), precision=prec, threads=n_threads,
-        warmup=warmup, runs=runs, input_shape=list(result["input_shape"]),
-        latency_ms={k: round(v, 4) for k, v in stats.items()}, fps=round(1000.0 / stats["mean"], 2),
-        peak_rss_mb=round(peak, 1), memory_budget_mb=budget, within_budget=budget_used_mb(peak, nvmap) <= budget,
-        paper_fps=paper, paper_power=prof.paper_power if paper is not None else None,
-        model=facts, torch_in_process=bool(result.get("torch_imported")), trtexec=trtexec,
-        engine=result.get("engine"), nvmap_mb=nvmap, versions=result.get("versions", {}),
-        latencies_ms=[round(v, 4) for v in result["latencies_ms"]])
-    if not report.within_budget:
-        err = BudgetExceededError(_over_budget_message(peak, budget, prof.name, "the timed runs", nvmap))
-        err.report = report  # type: ignore[attr-defined]
-        raise err
+    run = _BenchRun(prof=prof, device=device, on_board=on_board, choice=choice, threads=n_threads,
+                    precision=prec, asked_precision=precision, runs=runs, warmup=warmup, budget=budget,
+                    workspace=_trt_workspace(choice, budget))
+    result = _run_child(_child_spec(run, target, cache_dir), timeout_s)
+    report = _assemble_report(run, target, result)
+    _refuse_over_budget(report, run, result)
     if out_path is not None:
         write_report(report, out_path, overwrite=overwrite)
     return report
+
+
+def _check_counts(runs: int, warmup: int) -> Tuple[int, int]:
+    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+        raise UsageError("--runs must be at least 1, got %r" % (runs,))
+    if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
+        raise UsageError("--warmup must be 0 or more, got %r" % (warmup,))
+    return runs, warmup
+
+
+def _check_budget(prof: Profile, memory_budget_mb: Optional[int]) -> int:
+    """The run's memory budget in MB: ``memory_budget_mb``, default the profile's; refused unless positive."""
+    budget = prof.memory_budget_mb if memory_budget_mb is None else int(memory_budget_mb)
+    if budget < 1:
+        raise UsageError("memory budget must be a positive number of MB, got %d" % budget)
+    return budget
+
+
+def _check_model_options(model: Optional[Union[str, Path]], variant: Optional[str], dataset: Optional[str],
+                         weights: Optional[str], input_size: Any, backend: str) -> None:
+    """Refuse --model together with --variant, or with the options that only a variant (or torch) uses."""
+    if model is not None and variant is not None:
+        raise UsageError("give either --model PATH or --variant/--dataset, not both")
+    if model is not None and backend != "torch":
+        for flag, value in (("--dataset", dataset), ("--weights", weights), ("--input-size", input_size)):
+            if value is not None:
+                raise UsageError("%s applies to --variant (or --backend torch); the ONNX file of --model runs as "
+                                 "exported, with its own card: leave out %s" % (flag, flag))
+
+
+def _check_output(output: Optional[Union[str, Path]], overwrite: bool) -> Optional[Path]:
+    """The checked --output path of the JSON report, or None without one."""
+    if overwrite and output is None:
+        raise UsageError("--overwrite replaces the --output report, but no --output is given: pass --output FILE "
+                         "or leave out --overwrite")
+    if output is None:
+        return None
+    return check_output_file(output, overwrite=overwrite, option="--output", example="bench.json")
+
+
+def _backend_here(requested: str, device: Optional[str]) -> BackendChoice:
+    """:func:`choose_backend` for this machine (``device``: its Jetson model, None on a host)."""
+    ort_providers = _ort_providers()
+    from .runtime.tensorrt import tensorrt_available
+
+    return choose_backend(requested, on_jetson=bool(device), tensorrt_importable=tensorrt_available(),
+                          ort_providers=ort_providers)
+
+
+def _run_threads(prof: Profile, choice: BackendChoice, threads: Optional[int], requested: str) -> Optional[int]:
+    """The run's intra-op CPU threads: ``threads``, default min(profile cores, available); None on TensorRT."""
+    avail = available_cores()
+    if choice.backend == "tensorrt":  # the GPU engine has no CPU thread count: threads is None in the report
+        if threads is not None:
+            raise UsageError("--threads sets the CPU threads of onnxruntime or torch; TensorRT (--backend %s) runs "
+                             "on the GPU: leave out --threads, or pass --backend onnxruntime" % requested)
+        return None
+    if threads is not None:
+        from .runtime.backends import check_threads
+
+        return check_threads(threads)
+    return emulation_threads(prof.cpu_cores, avail)
 
 
 @dataclass
@@ -396,68 +406,6 @@ def _prepare_model(target: _BenchModel, choice: BackendChoice) -> None:
                                precision=target.precision)
 
 
-def _check_counts(runs: int, warmup: int) -> Tuple[int, int]:
-    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
-        raise UsageError("--runs must be at least 1, got %r" % (runs,))
-    if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
-        raise UsageError("--warmup must be 0 or more, got %r" % (warmup,))
-    return runs, warmup
-
-
-def _check_budget(prof: Profile, memory_budget_mb: Optional[int]) -> int:
-    """The run's memory budget in MB: ``memory_budget_mb``, default the profile's; refused unless positive."""
-    budget = prof.memory_budget_mb if memory_budget_mb is None else int(memory_budget_mb)
-    if budget < 1:
-        raise UsageError("memory budget must be a positive number of MB, got %d" % budget)
-    return budget
-
-
-def _check_model_options(model: Optional[Union[str, Path]], variant: Optional[str], dataset: Optional[str],
-                         weights: Optional[str], input_size: Any, backend: str) -> None:
-    """Refuse --model together with --variant, or with the options that only a variant (or torch) uses."""
-    if model is not None and variant is not None:
-        raise UsageError("give either --model PATH or --variant/--dataset, not both")
-    if model is not None and backend != "torch":
-        for flag, value in (("--dataset", dataset), ("--weights", weights), ("--input-size", input_size)):
-            if value is not None:
-                raise UsageError("%s applies to --variant (or --backend torch); the ONNX file of --model runs as "
-                                 "exported, with its own card: leave out %s" % (flag, flag))
-
-
-def _check_output(output: Optional[Union[str, Path]], overwrite: bool) -> Optional[Path]:
-    """The checked --output path of the JSON report, or None without one."""
-    if overwrite and output is None:
-        raise UsageError("--overwrite replaces the --output report, but no --output is given: pass --output FILE "
-                         "or leave out --overwrite")
-    if output is None:
-        return None
-    return check_output_file(output, overwrite=overwrite, option="--output", example="bench.json")
-
-
-def _backend_here(requested: str, device: Optional[str]) -> BackendChoice:
-    """:func:`choose_backend` for this machine (``device``: its Jetson model, None on a host)."""
-    ort_providers = _ort_providers()
-    from .runtime.tensorrt import tensorrt_available
-
-    return choose_backend(requested, on_jetson=bool(device), tensorrt_importable=tensorrt_available(),
-                          ort_providers=ort_providers)
-
-
-def _run_threads(prof: Profile, choice: BackendChoice, threads: Optional[int], requested: str) -> Optional[int]:
-    """The run's intra-op CPU threads: ``threads``, default min(profile cores, available); None on TensorRT."""
-    avail = available_cores()
-    if choice.backend == "tensorrt":  # the GPU engine has no CPU thread count: threads is None in the report
-        if threads is not None:
-            raise UsageError("--threads sets the CPU threads of onnxruntime or torch; TensorRT (--backend %s) runs "
-                             "on the GPU: leave out --threads, or pass --backend onnxruntime" % requested)
-        return None
-    if threads is not None:
-        from .runtime.backends import check_threads
-
-        return check_threads(threads)
-    return emulation_threads(prof.cpu_cores, avail)
-
-
 def _choose_precision(prof: Profile, choice: BackendChoice, precision: Optional[str],
                       model_precision: Optional[str] = None) -> str:
     """What the backend computes at. TensorRT: ``precision``, default the profile's. onnxruntime
@@ -478,6 +426,114 @@ def _choose_precision(prof: Profile, choice: BackendChoice, precision: Optional[
                          "leave out --precision, or bench an %s export" % (precision, runs_as,
                                                                            _backend_label(choice), precision))
     return precision
+
+
+@dataclass(frozen=True)
+class _BenchRun:
+    """How one benchmark runs: the profile, this machine, the backend and its settings."""
+
+    prof: Profile
+    device: Optional[str]  # this machine's Jetson model, None on a host
+    on_board: bool  # this machine is the profile's board: nothing emulated
+    choice: BackendChoice
+    threads: Optional[int]
+    precision: str  # what the backend computes at
+    asked_precision: Optional[str]  # --precision as given: TensorRT's on the board (the trtexec line)
+    runs: int
+    warmup: int
+    budget: int
+    workspace: Optional[int]  # TensorRT's builder workspace, None without TensorRT
+
+
+def _trt_workspace(choice: BackendChoice, budget: int) -> Optional[int]:
+    """TensorRT's builder workspace for ``choice`` (None where TensorRT does not run)."""
+    if choice.backend == "tensorrt" or TRT_EP in choice.providers:
+        from .runtime.tensorrt import default_workspace
+
+        return default_workspace(budget)  # a quarter of the budget, the same rule as infer's default
+    return None
+
+
+def _child_spec(run: _BenchRun, target: _BenchModel, cache_dir: Optional[Union[str, Path]]) -> Dict[str, Any]:
+    """What the measuring process is to run (its JSON on stdin)."""
+    path, size, choice = target.path, target.size, run.choice
+    return {
+        "backend": choice.backend, "providers": list(choice.providers), "model": str(path) if path else None,
+        "variant": target.torch_variant, "weights": target.torch_weights,
+        "input_size": list(size) if size else None,
+        "precision": run.precision, "threads": run.threads, "runs": run.runs, "warmup": run.warmup,
+        "budget_mb": run.budget, "workspace": run.workspace, "cache_dir": str(cache_dir) if cache_dir else None,
+        "profile_name": run.prof.name,
+    }
+
+
+def _assemble_report(run: _BenchRun, target: _BenchModel, result: Dict[str, Any]) -> BenchReport:
+    """The BenchReport of the measuring process's ``result``."""
+    stats = latency_stats(result["latencies_ms"])
+    prof, choice, budget = run.prof, run.choice, run.budget
+    paper = _paper_fps(prof, target.facts, target.size)
+    trtexec = _trtexec_line(run, target.path)
+    note = _run_note(run)
+    peak = float(result["peak_rss_mb"])
+    nvmap = result.get("nvmap_mb")
+    return BenchReport(
+        profile=prof.name, profile_kind=prof.kind, device=_host_label(run.device), emulated=not run.on_board,
+        note=note, backend=choice.backend, backend_reason=choice.reason,
+        providers=list(result.get("providers") or choice.providers), precision=run.precision, threads=run.threads,
+        warmup=run.warmup, runs=run.runs, input_shape=list(result["input_shape"]),
+        latency_ms={k: round(v, 4) for k, v in stats.items()}, fps=round(1000.0 / stats["mean"], 2),
+        peak_rss_mb=round(peak, 1), memory_budget_mb=budget, within_budget=budget_used_mb(peak, nvmap) <= budget,
+        paper_fps=paper, paper_power=prof.paper_power if paper is not None else None,
+        model=target.facts, torch_in_process=bool(result.get("torch_imported")), trtexec=trtexec,
+        engine=result.get("engine"), nvmap_mb=nvmap, versions=result.get("versions", {}),
+        latencies_ms=[round(v, 4) for v in result["latencies_ms"]])
+
+
+def _paper_fps(prof: Profile, facts: Dict[str, Any], size: Optional[Sequence[int]]) -> Optional[float]:
+    """The paper's fps for this model on ``prof``'s board, or None (no figure, or not the paper's input size)."""
+    variant_name = facts.get("variant")
+    ds_name = facts.get("dataset")
+    if variant_name and ds_name and size is not None and _is_paper_size(ds_name, size):
+        return prof.paper_fps(variant_name, ds_name)
+    return None
+
+
+def _trtexec_line(run: _BenchRun, path: Optional[Path]) -> Optional[str]:
+    """The trtexec command that measures the ONNX file on a Jetson profile's board, or None."""
+    if not (run.prof.is_jetson and path is not None):
+        return None
+    from .runtime.tensorrt import default_workspace, trtexec_command
+
+    ws = run.workspace if run.workspace is not None else default_workspace(run.budget)
+    # TensorRT's precision on the board (the run's own when this is TensorRT), also beside an emulation.
+    board_precision = tensorrt_precision(run.prof, run.asked_precision)
+    return " ".join(trtexec_command(path, precision=board_precision, workspace=ws,
+                                    tensorrt_version=run.prof.tensorrt, iterations=run.runs))
+
+
+def _run_note(run: _BenchRun) -> str:
+    """The report's note: where the figures were measured, and what a host run emulates."""
+    prof, choice, device = run.prof, run.choice, run.device
+    if run.on_board:
+        return "measured on the device (%s) with %s" % (device, _backend_label(choice))
+    if prof.is_jetson:
+        cores = ("%d of its %d cores" % (run.threads, prof.cpu_cores) if run.threads is not None else
+                 "this machine's GPU, not its own")
+        return ("%s: %s on %s, emulating %s (%s, %d MB budget); the paper's fps is PyTorch on "
+                "the board's GPU" % (HOST_NOTE, _backend_label(choice), _host_label(device), prof.name,
+                                     cores, run.budget))
+    return "%s: %s on %s" % (HOST_NOTE, _backend_label(choice), _host_label(device))
+
+
+def _refuse_over_budget(report: BenchReport, run: _BenchRun, result: Dict[str, Any]) -> None:
+    """Raise BudgetExceededError, the report attached, when the run went over its memory budget."""
+    if report.within_budget:
+        return
+    peak = float(result["peak_rss_mb"])
+    nvmap = result.get("nvmap_mb")
+    err = BudgetExceededError(_over_budget_message(peak, run.budget, run.prof.name, "the timed runs", nvmap))
+    err.report = report  # type: ignore[attr-defined]
+    raise err
 
 
 def _backend_label(choice: BackendChoice) -> str:
