@@ -37,7 +37,7 @@ import os
 import time
 from dataclasses import asdict, astuple, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
+from typing import IO, Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -291,6 +291,58 @@ def _check_config(cfg: TrainConfig) -> None:
         raise UsageError("--workers must be 0 or more")
 
 
+@dataclass
+class _Procs:
+    """This process's place in the run: DDP world size, rank, local rank and device."""
+
+    world: int
+    rank: int
+    local_rank: int
+    device: torch.device
+
+    @property
+    def distributed(self) -> bool:
+        return self.world > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+@dataclass
+class _Fit:
+    """The model and what trains it."""
+
+    model: torch.nn.Module
+    net: torch.nn.Module  # the model as trained: itself, or its DDP wrapper
+    loss_weights: LossWeights
+    loss_fn: BalancedLoss
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.StepLR
+
+
+@dataclass
+class _Feed:
+    """The training batches of this process, and what orders them."""
+
+    train_set: TrainingSet
+    sampler: Optional[DistributedSampler]
+    gen: torch.Generator
+    loader: DataLoader
+
+
+@dataclass
+class _Progress:
+    """Where the run stands: its first epoch, the best so far, the epochs logged, the open log."""
+
+    start_epoch: int
+    best_metric: float
+    best_epoch: int
+    history: List[Dict[str, Any]] = field(default_factory=list)
+    saved: bool = False  # a resume file written: a failed new run keeps its log from then on
+    log: Optional[IO[str]] = None
+
+
 def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
           on_epoch: Optional[StepCallback] = None) -> TrainResult:
     """Train METER-``cfg.variant`` on ``cfg.data`` and keep the best checkpoint at ``cfg.output``.
@@ -313,13 +365,130 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     # started for a run that cannot save.
     output, resume_file, log_file = _check_outputs(cfg)
     # The run being resumed, before the data: an option that contradicts it costs nothing.
+    cfg, state, run = _resolve_resume(cfg, variant, resume_file)
+    data = open_dataset(cfg.data, fmt.name, **cfg.dataset_options)
+    card = _card_for(cfg, variant, data, state, run)
+    train_idx, val_data = _split_data(cfg, data, fmt.name)
+    procs = _start_processes(cfg)
+    fit = _build_model(cfg, variant, card, procs.device)
+    progress = _restore(fit, state)
+    fit.net = _distribute(fit.model, procs)
+    feed = _make_loader(cfg, data, train_idx, card, procs)
+    val_crop = _validation_crop(cfg, val_data)
+    device = procs.device
+    try:
+        if procs.is_main:
+            try:
+                progress.log = open(str(log_file), "a" if cfg.resume else "w")
+            except OSError as exc:
+                raise OutputError("cannot write the log %s (%s): choose another --log"
+                                  % (log_file, exc.strerror or exc)) from None
+            _log(progress.log, {"event": "start", "time": time.time(), "variant": variant, "card": card.to_dict(),
+                                "train_pairs": len(train_idx), "val_pairs": len(val_data), "world_size": procs.world,
+                                "start_epoch": progress.start_epoch, "config": _config_dict(cfg),
+                                "loss_weights": asdict(fit.loss_weights), "meter_edge_version": __version__})
+        steps = len(feed.loader)
+        for epoch in range(progress.start_epoch, cfg.epochs + 1):
+            t0 = time.perf_counter()
+            feed.train_set.set_epoch(epoch)
+            # Shuffle order from (seed, epoch) alone, so a resumed run sees the batches the
+            # uninterrupted run would have seen.
+            feed.gen.manual_seed(cfg.seed * 1000003 + epoch)
+            if feed.sampler is not None:
+                feed.sampler.set_epoch(epoch)
+            fit.net.train()
+            sums = torch.zeros(len(LOSS_TERMS) + 1, dtype=torch.float64)
+            for step, (x, y, m) in enumerate(feed.loader, 1):
+                x, y, m = x.to(device, non_blocking=True), y.to(device, non_blocking=True), m.to(device)
+                terms = fit.loss_fn(fit.net(x), y, m)
+                if not torch.isfinite(terms["loss"]):
+                    # Stop before the optimizer spreads NaNs; the best checkpoint so far stays intact.
+                    raise UsageError("training diverged at epoch %d, step %d (loss %s): lower --lr (now %g)"
+                                     % (epoch, step, float(terms["loss"].detach()), cfg.lr))
+                fit.optimizer.zero_grad(set_to_none=True)
+                terms["loss"].backward()
+                fit.optimizer.step()
+                b = x.shape[0]
+                sums[:-1] += torch.tensor([float(terms[k].detach()) * b for k in LOSS_TERMS], dtype=torch.float64)
+                sums[-1] += b
+                if on_step is not None and procs.is_main:
+                    on_step({"epoch": epoch, "epochs": cfg.epochs, "step": step, "steps": steps,
+                             **{k: float(terms[k].detach()) for k in LOSS_TERMS}})
+            if procs.distributed:
+                dist.all_reduce(sums)
+            lr = fit.optimizer.param_groups[0]["lr"]
+            fit.scheduler.step()
+            train_terms = {k: float(sums[i] / sums[-1]) for i, k in enumerate(LOSS_TERMS)}
+            if procs.is_main:
+                report = evaluate(val_data, TorchPredictor(card, model=fit.model, device=procs.device.type),
+                                  cap_m=card.depth_cap_m, min_m=card.min_depth_m, crop=val_crop)
+                metric = report.mean["rmse_m"]
+                improved = metric < progress.best_metric
+                if improved:
+                    progress.best_metric, progress.best_epoch = metric, epoch
+                    # Plain state dict in the official layout, CPU tensors, atomic: the authors'
+                    # code and every meter-edge command load it as is.
+                    save_atomic({k: v.detach().cpu() for k, v in fit.model.state_dict().items()}, output)
+                    # Its card beside it: export, check and eval read the dataset, input size
+                    # and units from it (a KITTI-card run is not exported with NYU's card).
+                    write_text_atomic(checkpoint_card_path(output), card.with_overrides(
+                        checkpoint=str(output), checkpoint_sha256=sha256_file(output), precision="fp32").to_json()
+                        + "\n")
+                save_atomic({"kind": RESUME_KIND, "variant": variant, "dataset": card.dataset, "epoch": epoch,
+                             "model": {k: v.detach().cpu() for k, v in fit.model.state_dict().items()},
+                             "optimizer": fit.optimizer.state_dict(), "scheduler": fit.scheduler.state_dict(),
+                             "best_metric": progress.best_metric, "best_epoch": progress.best_epoch,
+                             "input_size": list(card.input_size), "run": run_record(cfg, card, fit.loss_weights),
+                             "meter_edge_version": __version__},
+                            resume_file)
+                progress.saved = True
+                record = {"event": "epoch", "epoch": epoch, "lr": lr, "train": train_terms,
+                          "samples": int(sums[-1]), "steps": steps, "world_size": procs.world,
+                          "val": {k: report.mean[k] for k in ("rmse_m", "rel", "delta1", "delta2", "delta3",
+                                                               "rmse_log", "log10")},
+                          "val_images": report.evaluated, "best": improved, "best_epoch": progress.best_epoch,
+                          "best_rmse_m": progress.best_metric, "time_s": time.perf_counter() - t0}
+                progress.history.append(record)
+                _log(progress.log, record)
+                if on_epoch is not None:
+                    on_epoch(record)
+            if procs.distributed:
+                dist.barrier()
+        if procs.is_main:
+            _log(progress.log, {"event": "end", "best_epoch": progress.best_epoch, "best_rmse_m": progress.best_metric,
+                                "output": str(output), "resume": str(resume_file)})
+    except BaseException:
+        # A new run that fails before its first checkpoint leaves nothing behind, not even a log.
+        if progress.log is not None and not cfg.resume and not progress.saved:
+            progress.log.close()
+            progress.log = None
+            if log_file.is_file():
+                log_file.unlink()
+        raise
+    finally:
+        if progress.log is not None:
+            progress.log.close()
+        if procs.distributed and dist.is_initialized():
+            dist.destroy_process_group()
+    return TrainResult(output, resume_file, log_file, progress.best_epoch, progress.best_metric,
+                       len(progress.history), progress.history, card, procs.rank)
+
+
+def _resolve_resume(cfg: TrainConfig, variant: str, resume_file: Path
+                    ) -> Tuple[TrainConfig, Optional[Dict[str, Any]], Optional[Dict[str, Any]]]:
+    """(``cfg`` resolved, the resume file's state, its stored run): the state and run are None in a new run."""
     state = load_resume_state(resume_file, variant) if cfg.resume else None  # type: Optional[Dict[str, Any]]
     run = stored_run(state) if state is not None else None
     cfg = resolve_config(cfg, run)
     if state is not None and int(state["epoch"]) >= cfg.epochs:
         raise UsageError("%s already finished epoch %d of %d: pass a larger --epochs to train on"
                          % (resume_file, int(state["epoch"]), cfg.epochs))
-    data = open_dataset(cfg.data, fmt.name, **cfg.dataset_options)
+    return cfg, state, run
+
+
+def _card_for(cfg: TrainConfig, variant: str, data: DepthDataset, state: Optional[Dict[str, Any]],
+              run: Optional[Dict[str, Any]]) -> ModelCard:
+    """The card the run trains for, checked against the run being resumed."""
     dataset_name = cfg.dataset or data.dataset
     card = official_card(variant, get_dataset(dataset_name).name) if variant != "test" else \
         _test_card(dataset_name)
@@ -328,10 +497,14 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     card = card.with_overrides(checkpoint=str(cfg.output))
     if run is not None:
         _check_card(card, run, state)
+    return card
 
+
+def _split_data(cfg: TrainConfig, data: DepthDataset, fmt_name: str) -> Tuple[List[int], DepthDataset]:
+    """(the training pairs' indices into ``data``, the validation set), one pair of each read."""
     if cfg.val_data is not None:
         val_fmt = get_format(cfg.val_format or cfg.format).name
-        val_data = open_dataset(cfg.val_data, val_fmt, **(cfg.dataset_options if val_fmt == fmt.name else {}))
+        val_data = open_dataset(cfg.val_data, val_fmt, **(cfg.dataset_options if val_fmt == fmt_name else {}))
         train_idx = list(range(len(data)))
     else:
         fraction = DEFAULT_VAL_FRACTION if cfg.val_fraction is None else cfg.val_fraction
@@ -343,7 +516,11 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     # Read one pair of each set now, so a malformed file fails before any training.
     data[train_idx[0]]
     val_data[0]
+    return train_idx, val_data
 
+
+def _start_processes(cfg: TrainConfig) -> _Procs:
+    """This process's rank and device, with the DDP process group started under torchrun."""
     world, rank, local_rank = _dist_info()
     if world > 1 and cfg.batch_size % world:
         raise UsageError("batch size %d does not split evenly over %d processes: use a multiple of %d"
@@ -354,7 +531,11 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     device = torch.device("cuda", local_rank) if cfg.device == "cuda" else torch.device("cpu")
     if device.type == "cuda":
         torch.cuda.set_device(device)
+    return _Procs(world, rank, local_rank, device)
 
+
+def _build_model(cfg: TrainConfig, variant: str, card: ModelCard, device: torch.device) -> _Fit:
+    """A new model on ``device`` (from --weights if given), its loss, optimizer and lr schedule."""
     torch.manual_seed(cfg.seed)
     model = create_model(variant)
     if cfg.weights:
@@ -365,133 +546,48 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas),
                                   weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma)
-    start_epoch, best_metric, best_epoch = 1, math.inf, 0
-    if state is not None:
-        model.load_state_dict(state["model"], strict=True)
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        start_epoch = int(state["epoch"]) + 1
-        best_metric = float(state.get("best_metric", math.inf))
-        best_epoch = int(state.get("best_epoch", 0))
-    net = model
-    if distributed:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[local_rank] if device.type == "cuda" else None)
+    return _Fit(model, model, weights, loss_fn, optimizer, scheduler)
 
+
+def _restore(fit: _Fit, state: Optional[Dict[str, Any]]) -> _Progress:
+    """Where the run starts: epoch 1 in a new run, else after the resume file's epoch, with its state loaded."""
+    if state is None:
+        return _Progress(start_epoch=1, best_metric=math.inf, best_epoch=0)
+    fit.model.load_state_dict(state["model"], strict=True)
+    fit.optimizer.load_state_dict(state["optimizer"])
+    fit.scheduler.load_state_dict(state["scheduler"])
+    return _Progress(start_epoch=int(state["epoch"]) + 1, best_metric=float(state.get("best_metric", math.inf)),
+                     best_epoch=int(state.get("best_epoch", 0)))
+
+
+def _distribute(model: torch.nn.Module, procs: _Procs) -> torch.nn.Module:
+    """``model`` as this process trains it: wrapped in DDP under torchrun, else itself."""
+    if not procs.distributed:
+        return model
+    return torch.nn.parallel.DistributedDataParallel(
+        model, device_ids=[procs.local_rank] if procs.device.type == "cuda" else None)
+
+
+def _make_loader(cfg: TrainConfig, data: DepthDataset, train_idx: List[int], card: ModelCard,
+                 procs: _Procs) -> _Feed:
+    """The training batches of this process: its share of the global batch, shuffled by the seed."""
     train_set = TrainingSet(data, train_idx, card, cfg.augment_config if cfg.augment else None, cfg.seed)
-    sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed) \
-        if distributed else None
+    sampler = DistributedSampler(train_set, num_replicas=procs.world, rank=procs.rank, shuffle=True, seed=cfg.seed) \
+        if procs.distributed else None
     gen = torch.Generator()
     gen.manual_seed(cfg.seed)
-    loader = DataLoader(train_set, batch_size=cfg.batch_size // world, shuffle=sampler is None, sampler=sampler,
+    loader = DataLoader(train_set, batch_size=cfg.batch_size // procs.world, shuffle=sampler is None, sampler=sampler,
                         num_workers=cfg.workers, generator=gen, drop_last=False,
-                        pin_memory=device.type == "cuda")
+                        pin_memory=procs.device.type == "cuda")
+    return _Feed(train_set, sampler, gen, loader)
+
+
+def _validation_crop(cfg: TrainConfig, val_data: DepthDataset) -> str:
+    """The crop validation uses, checked now."""
     # The data format's crop, as `meter-edge eval` takes it (Garg for KITTI, Eigen's for NYU's test sets).
     val_crop = cfg.val_crop if cfg.val_crop is not None else (val_data.default_crop or "none")
     crop_mask((1, 1), val_crop)
-    cap_m = card.depth_cap_m
-
-    is_main = rank == 0
-    log = None
-    saved = False
-    history = []  # type: List[Dict[str, Any]]
-    try:
-        if is_main:
-            try:
-                log = open(str(log_file), "a" if cfg.resume else "w")
-            except OSError as exc:
-                raise OutputError("cannot write the log %s (%s): choose another --log"
-                                  % (log_file, exc.strerror or exc)) from None
-            _log(log, {"event": "start", "time": time.time(), "variant": variant, "card": card.to_dict(),
-                       "train_pairs": len(train_idx), "val_pairs": len(val_data), "world_size": world,
-                       "start_epoch": start_epoch, "config": _config_dict(cfg),
-                       "loss_weights": asdict(weights), "meter_edge_version": __version__})
-        steps = len(loader)
-        for epoch in range(start_epoch, cfg.epochs + 1):
-            t0 = time.perf_counter()
-            train_set.set_epoch(epoch)
-            # Shuffle order from (seed, epoch) alone, so a resumed run sees the batches the
-            # uninterrupted run would have seen.
-            gen.manual_seed(cfg.seed * 1000003 + epoch)
-            if sampler is not None:
-                sampler.set_epoch(epoch)
-            net.train()
-            sums = torch.zeros(len(LOSS_TERMS) + 1, dtype=torch.float64)
-            for step, (x, y, m) in enumerate(loader, 1):
-                x, y, m = x.to(device, non_blocking=True), y.to(device, non_blocking=True), m.to(device)
-                terms = loss_fn(net(x), y, m)
-                if not torch.isfinite(terms["loss"]):
-                    # Stop before the optimizer spreads NaNs; the best checkpoint so far stays intact.
-                    raise UsageError("training diverged at epoch %d, step %d (loss %s): lower --lr (now %g)"
-                                     % (epoch, step, float(terms["loss"].detach()), cfg.lr))
-                optimizer.zero_grad(set_to_none=True)
-                terms["loss"].backward()
-                optimizer.step()
-                b = x.shape[0]
-                sums[:-1] += torch.tensor([float(terms[k].detach()) * b for k in LOSS_TERMS], dtype=torch.float64)
-                sums[-1] += b
-                if on_step is not None and is_main:
-                    on_step({"epoch": epoch, "epochs": cfg.epochs, "step": step, "steps": steps,
-                             **{k: float(terms[k].detach()) for k in LOSS_TERMS}})
-            if distributed:
-                dist.all_reduce(sums)
-            lr = optimizer.param_groups[0]["lr"]
-            scheduler.step()
-            train_terms = {k: float(sums[i] / sums[-1]) for i, k in enumerate(LOSS_TERMS)}
-            record = None
-            if is_main:
-                report = evaluate(val_data, TorchPredictor(card, model=model, device=device.type), cap_m=cap_m,
-                                  min_m=card.min_depth_m, crop=val_crop)
-                metric = report.mean["rmse_m"]
-                improved = metric < best_metric
-                if improved:
-                    best_metric, best_epoch = metric, epoch
-                    # Plain state dict in the official layout, CPU tensors, atomic: the authors'
-                    # code and every meter-edge command load it as is.
-                    save_atomic({k: v.detach().cpu() for k, v in model.state_dict().items()}, output)
-                    # Its card beside it: export, check and eval read the dataset, input size
-                    # and units from it (a KITTI-card run is not exported with NYU's card).
-                    write_text_atomic(checkpoint_card_path(output), card.with_overrides(
-                        checkpoint=str(output), checkpoint_sha256=sha256_file(output), precision="fp32").to_json()
-                        + "\n")
-                save_atomic({"kind": RESUME_KIND, "variant": variant, "dataset": card.dataset, "epoch": epoch,
-                             "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-                             "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                             "best_metric": best_metric, "best_epoch": best_epoch,
-                             "input_size": list(card.input_size), "run": run_record(cfg, card, weights),
-                             "meter_edge_version": __version__},
-                            resume_file)
-                saved = True
-                record = {"event": "epoch", "epoch": epoch, "lr": lr, "train": train_terms,
-                          "samples": int(sums[-1]), "steps": steps, "world_size": world,
-                          "val": {k: report.mean[k] for k in ("rmse_m", "rel", "delta1", "delta2", "delta3",
-                                                               "rmse_log", "log10")},
-                          "val_images": report.evaluated, "best": improved, "best_epoch": best_epoch,
-                          "best_rmse_m": best_metric, "time_s": time.perf_counter() - t0}
-                history.append(record)
-                _log(log, record)
-                if on_epoch is not None:
-                    on_epoch(record)
-            if distributed:
-                dist.barrier()
-        if is_main:
-            _log(log, {"event": "end", "best_epoch": best_epoch, "best_rmse_m": best_metric,
-                       "output": str(output), "resume": str(resume_file)})
-    except BaseException:
-        # A new run that fails before its first checkpoint leaves nothing behind, not even a log.
-        if log is not None and not cfg.resume and not saved:
-            log.close()
-            log = None
-            if log_file.is_file():
-                log_file.unlink()
-        raise
-    finally:
-        if log is not None:
-            log.close()
-        if distributed and dist.is_initialized():
-            dist.destroy_process_group()
-    return TrainResult(output, resume_file, log_file, best_epoch, best_metric,
-                       len(history), history, card, rank)
+    return val_crop
 
 
 def run_record(cfg: TrainConfig, card: ModelCard, loss_weights: LossWeights) -> Dict[str, Any]:
