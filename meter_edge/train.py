@@ -343,6 +343,20 @@ class _Progress:
     log: Optional[IO[str]] = None
 
 
+@dataclass
+class _RunContext:
+    """What the epochs of a run share: its resolved config, card, outputs, processes, validation."""
+
+    cfg: TrainConfig
+    variant: str
+    card: ModelCard
+    output: Path
+    resume_file: Path
+    procs: _Procs
+    val_data: DepthDataset
+    val_crop: str
+
+
 def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
           on_epoch: Optional[StepCallback] = None) -> TrainResult:
     """Train METER-``cfg.variant`` on ``cfg.data`` and keep the best checkpoint at ``cfg.output``.
@@ -375,81 +389,16 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     fit.net = _distribute(fit.model, procs)
     feed = _make_loader(cfg, data, train_idx, card, procs)
     val_crop = _validation_crop(cfg, val_data)
-    device = procs.device
+    ctx = _RunContext(cfg, variant, card, output, resume_file, procs, val_data, val_crop)
     try:
         if procs.is_main:
-            try:
-                progress.log = open(str(log_file), "a" if cfg.resume else "w")
-            except OSError as exc:
-                raise OutputError("cannot write the log %s (%s): choose another --log"
-                                  % (log_file, exc.strerror or exc)) from None
-            _log(progress.log, {"event": "start", "time": time.time(), "variant": variant, "card": card.to_dict(),
-                                "train_pairs": len(train_idx), "val_pairs": len(val_data), "world_size": procs.world,
-                                "start_epoch": progress.start_epoch, "config": _config_dict(cfg),
-                                "loss_weights": asdict(fit.loss_weights), "meter_edge_version": __version__})
-        steps = len(feed.loader)
+            progress.log = _open_log(log_file, cfg.resume)
+            _log(progress.log, _start_record(ctx, len(train_idx), progress.start_epoch, fit.loss_weights))
         for epoch in range(progress.start_epoch, cfg.epochs + 1):
             t0 = time.perf_counter()
-            feed.train_set.set_epoch(epoch)
-            # Shuffle order from (seed, epoch) alone, so a resumed run sees the batches the
-            # uninterrupted run would have seen.
-            feed.gen.manual_seed(cfg.seed * 1000003 + epoch)
-            if feed.sampler is not None:
-                feed.sampler.set_epoch(epoch)
-            fit.net.train()
-            sums = torch.zeros(len(LOSS_TERMS) + 1, dtype=torch.float64)
-            for step, (x, y, m) in enumerate(feed.loader, 1):
-                x, y, m = x.to(device, non_blocking=True), y.to(device, non_blocking=True), m.to(device)
-                terms = fit.loss_fn(fit.net(x), y, m)
-                if not torch.isfinite(terms["loss"]):
-                    # Stop before the optimizer spreads NaNs; the best checkpoint so far stays intact.
-                    raise UsageError("training diverged at epoch %d, step %d (loss %s): lower --lr (now %g)"
-                                     % (epoch, step, float(terms["loss"].detach()), cfg.lr))
-                fit.optimizer.zero_grad(set_to_none=True)
-                terms["loss"].backward()
-                fit.optimizer.step()
-                b = x.shape[0]
-                sums[:-1] += torch.tensor([float(terms[k].detach()) * b for k in LOSS_TERMS], dtype=torch.float64)
-                sums[-1] += b
-                if on_step is not None and procs.is_main:
-                    on_step({"epoch": epoch, "epochs": cfg.epochs, "step": step, "steps": steps,
-                             **{k: float(terms[k].detach()) for k in LOSS_TERMS}})
-            if procs.distributed:
-                dist.all_reduce(sums)
-            lr = fit.optimizer.param_groups[0]["lr"]
-            fit.scheduler.step()
-            train_terms = {k: float(sums[i] / sums[-1]) for i, k in enumerate(LOSS_TERMS)}
+            trained = _train_epoch(ctx, fit, feed, epoch, on_step)
             if procs.is_main:
-                report = evaluate(val_data, TorchPredictor(card, model=fit.model, device=procs.device.type),
-                                  cap_m=card.depth_cap_m, min_m=card.min_depth_m, crop=val_crop)
-                metric = report.mean["rmse_m"]
-                improved = metric < progress.best_metric
-                if improved:
-                    progress.best_metric, progress.best_epoch = metric, epoch
-                    # Plain state dict in the official layout, CPU tensors, atomic: the authors'
-                    # code and every meter-edge command load it as is.
-                    save_atomic({k: v.detach().cpu() for k, v in fit.model.state_dict().items()}, output)
-                    # Its card beside it: export, check and eval read the dataset, input size
-                    # and units from it (a KITTI-card run is not exported with NYU's card).
-                    write_text_atomic(checkpoint_card_path(output), card.with_overrides(
-                        checkpoint=str(output), checkpoint_sha256=sha256_file(output), precision="fp32").to_json()
-                        + "\n")
-                save_atomic({"kind": RESUME_KIND, "variant": variant, "dataset": card.dataset, "epoch": epoch,
-                             "model": {k: v.detach().cpu() for k, v in fit.model.state_dict().items()},
-                             "optimizer": fit.optimizer.state_dict(), "scheduler": fit.scheduler.state_dict(),
-                             "best_metric": progress.best_metric, "best_epoch": progress.best_epoch,
-                             "input_size": list(card.input_size), "run": run_record(cfg, card, fit.loss_weights),
-                             "meter_edge_version": __version__},
-                            resume_file)
-                progress.saved = True
-                record = {"event": "epoch", "epoch": epoch, "lr": lr, "train": train_terms,
-                          "samples": int(sums[-1]), "steps": steps, "world_size": procs.world,
-                          "val": {k: report.mean[k] for k in ("rmse_m", "rel", "delta1", "delta2", "delta3",
-                                                               "rmse_log", "log10")},
-                          "val_images": report.evaluated, "best": improved, "best_epoch": progress.best_epoch,
-                          "best_rmse_m": progress.best_metric, "time_s": time.perf_counter() - t0}
-                progress.history.append(record)
-                _log(progress.log, record)
+                record = _finish_epoch(ctx, fit, progress, epoch, trained, t0)
                 if on_epoch is not None:
                     on_epoch(record)
             if procs.distributed:
@@ -588,6 +537,108 @@ def _validation_crop(cfg: TrainConfig, val_data: DepthDataset) -> str:
     val_crop = cfg.val_crop if cfg.val_crop is not None else (val_data.default_crop or "none")
     crop_mask((1, 1), val_crop)
     return val_crop
+
+
+def _open_log(log_file: Path, resume: bool) -> IO[str]:
+    """The log, opened to append on resume, else new."""
+    try:
+        return open(str(log_file), "a" if resume else "w")
+    except OSError as exc:
+        raise OutputError("cannot write the log %s (%s): choose another --log"
+                          % (log_file, exc.strerror or exc)) from None
+
+
+def _start_record(ctx: _RunContext, train_pairs: int, start_epoch: int, loss_weights: LossWeights) -> Dict[str, Any]:
+    """The log's "start" record of the run."""
+    return {"event": "start", "time": time.time(), "variant": ctx.variant, "card": ctx.card.to_dict(),
+            "train_pairs": train_pairs, "val_pairs": len(ctx.val_data), "world_size": ctx.procs.world,
+            "start_epoch": start_epoch, "config": _config_dict(ctx.cfg),
+            "loss_weights": asdict(loss_weights), "meter_edge_version": __version__}
+
+
+def _train_epoch(ctx: _RunContext, fit: _Fit, feed: _Feed, epoch: int,
+                 on_step: Optional[StepCallback]) -> Dict[str, Any]:
+    """Train one epoch; the training part of its record (lr, mean loss terms over all processes, samples, steps)."""
+    cfg, procs = ctx.cfg, ctx.procs
+    device = procs.device
+    feed.train_set.set_epoch(epoch)
+    # Shuffle order from (seed, epoch) alone, so a resumed run sees the batches the
+    # uninterrupted run would have seen.
+    feed.gen.manual_seed(cfg.seed * 1000003 + epoch)
+    if feed.sampler is not None:
+        feed.sampler.set_epoch(epoch)
+    fit.net.train()
+    steps = len(feed.loader)
+    sums = torch.zeros(len(LOSS_TERMS) + 1, dtype=torch.float64)
+    for step, (x, y, m) in enumerate(feed.loader, 1):
+        x, y, m = x.to(device, non_blocking=True), y.to(device, non_blocking=True), m.to(device)
+        terms = fit.loss_fn(fit.net(x), y, m)
+        if not torch.isfinite(terms["loss"]):
+            # Stop before the optimizer spreads NaNs; the best checkpoint so far stays intact.
+            raise UsageError("training diverged at epoch %d, step %d (loss %s): lower --lr (now %g)"
+                             % (epoch, step, float(terms["loss"].detach()), cfg.lr))
+        fit.optimizer.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        fit.optimizer.step()
+        b = x.shape[0]
+        sums[:-1] += torch.tensor([float(terms[k].detach()) * b for k in LOSS_TERMS], dtype=torch.float64)
+        sums[-1] += b
+        if on_step is not None and procs.is_main:
+            on_step({"epoch": epoch, "epochs": cfg.epochs, "step": step, "steps": steps,
+                     **{k: float(terms[k].detach()) for k in LOSS_TERMS}})
+    if procs.distributed:
+        dist.all_reduce(sums)
+    lr = fit.optimizer.param_groups[0]["lr"]
+    fit.scheduler.step()
+    return {"lr": lr, "train": {k: float(sums[i] / sums[-1]) for i, k in enumerate(LOSS_TERMS)},
+            "samples": int(sums[-1]), "steps": steps, "world_size": procs.world}
+
+
+def _finish_epoch(ctx: _RunContext, fit: _Fit, progress: _Progress, epoch: int, trained: Dict[str, Any],
+                  t0: float) -> Dict[str, Any]:
+    """Validate the epoch, save the best checkpoint and the resume file, log the epoch; its record."""
+    card = ctx.card
+    report = evaluate(ctx.val_data, TorchPredictor(card, model=fit.model, device=ctx.procs.device.type),
+                      cap_m=card.depth_cap_m, min_m=card.min_depth_m, crop=ctx.val_crop)
+    metric = report.mean["rmse_m"]
+    improved = metric < progress.best_metric
+    if improved:
+        progress.best_metric, progress.best_epoch = metric, epoch
+        _save_best(fit.model, card, ctx.output)
+    _save_resume(ctx, fit, progress, epoch)
+    progress.saved = True
+    record = {"event": "epoch", "epoch": epoch, **trained,
+              "val": {k: report.mean[k] for k in ("rmse_m", "rel", "delta1", "delta2", "delta3",
+                                                   "rmse_log", "log10")},
+              "val_images": report.evaluated, "best": improved, "best_epoch": progress.best_epoch,
+              "best_rmse_m": progress.best_metric, "time_s": time.perf_counter() - t0}
+    progress.history.append(record)
+    _log(progress.log, record)
+    return record
+
+
+def _save_best(model: torch.nn.Module, card: ModelCard, output: Path) -> None:
+    """Write the best checkpoint at ``output`` and its card beside it."""
+    # Plain state dict in the official layout, CPU tensors, atomic: the authors'
+    # code and every meter-edge command load it as is.
+    save_atomic({k: v.detach().cpu() for k, v in model.state_dict().items()}, output)
+    # Its card beside it: export, check and eval read the dataset, input size
+    # and units from it (a KITTI-card run is not exported with NYU's card).
+    write_text_atomic(checkpoint_card_path(output), card.with_overrides(
+        checkpoint=str(output), checkpoint_sha256=sha256_file(output), precision="fp32").to_json()
+        + "\n")
+
+
+def _save_resume(ctx: _RunContext, fit: _Fit, progress: _Progress, epoch: int) -> None:
+    """Write the resume file: model, optimizer, scheduler, progress and the run's settings after ``epoch``."""
+    card = ctx.card
+    save_atomic({"kind": RESUME_KIND, "variant": ctx.variant, "dataset": card.dataset, "epoch": epoch,
+                 "model": {k: v.detach().cpu() for k, v in fit.model.state_dict().items()},
+                 "optimizer": fit.optimizer.state_dict(), "scheduler": fit.scheduler.state_dict(),
+                 "best_metric": progress.best_metric, "best_epoch": progress.best_epoch,
+                 "input_size": list(card.input_size), "run": run_record(ctx.cfg, card, fit.loss_weights),
+                 "meter_edge_version": __version__},
+                ctx.resume_file)
 
 
 def run_record(cfg: TrainConfig, card: ModelCard, loss_weights: LossWeights) -> Dict[str, Any]:
