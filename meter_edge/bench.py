@@ -246,8 +246,8 @@ def run_benchmark(profile: Union[str, Path, Profile] = "host", *, model: Optiona
     cannot run), ProfileError, InputError (missing/unreadable model), OutputError (``output`` is a
     folder, exists without ``overwrite``, or its folder is missing/unwritable),
     BackendUnavailableError (backend not installed: the message says what to install),
-    BudgetExceededError (peak RSS over the budget; the exception's ``report`` holds the
-    measurement when the run finished; no report is written).
+    BudgetExceededError (peak RSS, plus nvmap where measured, over the budget; the exception's
+    ``report`` holds the measurement when the run finished; no report is written).
     """
     prof = load_profile(profile)
     runs, warmup = _check_counts(runs, warmup)
@@ -504,7 +504,12 @@ def _trtexec_line(run: _BenchRun, path: Optional[Path]) -> Optional[str]:
         return None
     from .runtime.tensorrt import default_workspace, trtexec_command
 
-    ws = run.workspace if run.workspace is not None else default_workspace(run.budget)
+    try:
+        ws = run.workspace if run.workspace is not None else default_workspace(run.budget)
+    except BudgetExceededError:
+        # A budget too small for a TensorRT workspace: this run (not TensorRT, else the workspace
+        # was refused before measuring) stands; there is no board command that would fit it.
+        return None
     # TensorRT's precision on the board (the run's own when this is TensorRT), also beside an emulation.
     board_precision = tensorrt_precision(run.prof, run.asked_precision)
     return " ".join(trtexec_command(path, precision=board_precision, workspace=ws,

@@ -289,6 +289,8 @@ def _check_config(cfg: TrainConfig) -> None:
         raise UsageError("--weights starts a new run from a checkpoint; --resume continues one: give only one")
     if cfg.workers < 0:
         raise UsageError("--workers must be 0 or more")
+    if cfg.val_crop is not None:
+        crop_mask((1, 1), cfg.val_crop)  # an unknown crop is refused before any data is opened
 
 
 @dataclass
@@ -384,13 +386,13 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     card = _card_for(cfg, variant, data, state, run)
     train_idx, val_data = _split_data(cfg, data, fmt.name)
     procs = _start_processes(cfg)
-    fit = _build_model(cfg, variant, card, procs.device)
-    progress = _restore(fit, state)
-    fit.net = _distribute(fit.model, procs)
-    feed = _make_loader(cfg, data, train_idx, card, procs)
-    val_crop = _validation_crop(cfg, val_data)
-    ctx = _RunContext(cfg, variant, card, output, resume_file, procs, val_data, val_crop)
-    try:
+    progress = None  # type: Optional[_Progress]
+    try:  # from here on, every exit destroys the process group (finally)
+        fit = _build_model(cfg, variant, card, procs.device)
+        progress = _restore(fit, state)
+        fit.net = _distribute(fit.model, procs)
+        feed = _make_loader(cfg, data, train_idx, card, procs)
+        ctx = _RunContext(cfg, variant, card, output, resume_file, procs, val_data, _validation_crop(cfg, val_data))
         if procs.is_main:
             progress.log = _open_log(log_file, cfg.resume)
             _log(progress.log, _start_record(ctx, len(train_idx), progress.start_epoch, fit.loss_weights))
@@ -408,14 +410,14 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
                                 "output": str(output), "resume": str(resume_file)})
     except BaseException:
         # A new run that fails before its first checkpoint leaves nothing behind, not even a log.
-        if progress.log is not None and not cfg.resume and not progress.saved:
+        if progress is not None and progress.log is not None and not cfg.resume and not progress.saved:
             progress.log.close()
             progress.log = None
             if log_file.is_file():
                 log_file.unlink()
         raise
     finally:
-        if progress.log is not None:
+        if progress is not None and progress.log is not None:
             progress.log.close()
         if procs.distributed and dist.is_initialized():
             dist.destroy_process_group()
@@ -532,11 +534,9 @@ def _make_loader(cfg: TrainConfig, data: DepthDataset, train_idx: List[int], car
 
 
 def _validation_crop(cfg: TrainConfig, val_data: DepthDataset) -> str:
-    """The crop validation uses, checked now."""
+    """The crop validation uses (a given one was checked by _check_config)."""
     # The data format's crop, as `meter-edge eval` takes it (Garg for KITTI, Eigen's for NYU's test sets).
-    val_crop = cfg.val_crop if cfg.val_crop is not None else (val_data.default_crop or "none")
-    crop_mask((1, 1), val_crop)
-    return val_crop
+    return cfg.val_crop if cfg.val_crop is not None else (val_data.default_crop or "none")
 
 
 def _open_log(log_file: Path, resume: bool) -> IO[str]:

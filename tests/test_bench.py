@@ -418,3 +418,19 @@ def test_tensorrt_reports_threads_as_not_applicable(tiny_model, fake_native_trt)
                                          r"\(--backend tensorrt\) runs on the GPU: leave out --threads"):
         run_benchmark("jetson-nano", model=tiny_model, backend="tensorrt", runs=2, threads=1)
     assert len(fake_native_trt) == 1
+
+
+def test_a_host_run_under_a_budget_too_small_for_tensorrt_has_no_trtexec_line(tiny_model):
+    # The trtexec line is advice for the board. Where the budget leaves under TensorRT's 16 MiB
+    # minimum workspace (40 MB / 4), a finished CPU run keeps its report and simply has no line,
+    # instead of failing on a TensorRT limit it never used.
+    from meter_edge.bench import _BenchRun, _trtexec_line, choose_backend
+    from meter_edge.targets import load_profile
+
+    nano = load_profile("jetson-nano")
+    choice = choose_backend("auto", on_jetson=False, tensorrt_importable=False, ort_providers=["CPUExecutionProvider"])
+    run = _BenchRun(prof=nano, device=None, on_board=False, choice=choice, threads=2, precision="fp32",
+                    asked_precision=None, runs=3, warmup=0, budget=40, workspace=None)
+    assert choice.backend == "onnxruntime" and _trtexec_line(run, Path(tiny_model)) is None
+    line = _trtexec_line(dataclasses.replace(run, budget=2100), Path(tiny_model))
+    assert "--workspace=525" in line and "--onnx=%s" % tiny_model in line

@@ -458,3 +458,14 @@ def test_outputs_and_contradictions_are_refused_before_training(tmp_path, monkey
 def test_val_fraction_defaults_to_a_tenth(tmp_path):
     r = train(_cfg(tmp_path / "v.pt", epochs=1, val_fraction=None))      # 5 pairs: 1 held out
     assert r.history[0]["samples"] == 4 and r.history[0]["val_images"] == 1
+
+
+def test_an_unknown_validation_crop_is_refused_before_the_data_is_opened(tmp_path, monkeypatch):
+    # TrainConfig.val_crop (Python API): checked with the other options, not after the data is
+    # opened, the model built and the processes started.
+    import meter_edge.train as train_mod
+
+    monkeypatch.setattr(train_mod, "open_dataset", lambda *a, **k: pytest.fail("opened the data before refusing"))
+    with pytest.raises(UsageError, match="unknown crop 'bogus': choose one of"):
+        train(_cfg(tmp_path / "out.pt", val_crop="bogus"))
+    assert list(tmp_path.iterdir()) == []
