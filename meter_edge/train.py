@@ -215,9 +215,14 @@ def _dist_info() -> Tuple[int, int, int]:
 
 
 def save_atomic(obj: Any, path: Union[str, Path]) -> None:
-    """torch.save to a temporary file in ``path``'s folder, then os.replace: never a partial file."""
+    """torch.save to a temporary file in ``path``'s folder, then os.replace: never a partial file.
+
+    Saved through a file object, so the archive's records are named "archive/..." rather than
+    after the random temporary name: the same weights give the same bytes, and the same sha256
+    on the card, whatever run wrote them."""
     with atomic_path(path) as tmp:
-        torch.save(obj, str(tmp))
+        with open(str(tmp), "wb") as f:
+            torch.save(obj, f)
 
 
 def load_resume_state(path: Union[str, Path], variant: str) -> Dict[str, Any]:

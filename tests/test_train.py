@@ -469,3 +469,17 @@ def test_an_unknown_validation_crop_is_refused_before_the_data_is_opened(tmp_pat
     with pytest.raises(UsageError, match="unknown crop 'bogus': choose one of"):
         train(_cfg(tmp_path / "out.pt", val_crop="bogus"))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_same_weights_save_to_the_same_bytes(tmp_path):
+    # A checkpoint's sha256 goes on its card: it must depend on the weights, not on the random
+    # temporary name the file was written under before its rename.
+    from meter_edge.train import save_atomic
+
+    sd = METER(TEST_VARIANT).state_dict()
+    save_atomic(sd, tmp_path / "a.pt")
+    save_atomic(sd, tmp_path / "b.pt")
+    assert (tmp_path / "a.pt").read_bytes() == (tmp_path / "b.pt").read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.pt", "b.pt"]        # no temporary left
+    back = torch.load(str(tmp_path / "a.pt"), map_location="cpu", weights_only=True)
+    assert all(torch.equal(back[k], v) for k, v in sd.items())
