@@ -24,10 +24,10 @@ limit would fail runs that fit.
 Host emulation: on a machine that is not the profile's board, onnxruntime's CPU provider runs
 with intra-op threads = min(profile cores, cores available) under the profile's memory budget;
 the report says ``emulated: true`` and "host figures, not device fps". On a Jetson (detected
-from /proc/device-tree/model or /etc/nv_tegra_release) ``auto`` picks TensorRT at the profile's
-precision: native ``tensorrt`` when importable (JetPack 5/6), else onnxruntime's TensorRT execution
-provider (JetPack 4.6's Python 3.8 container, where the tensorrt bindings do not exist) with its
-engine cache.
+from $METER_EDGE_JETSON_MODEL, /proc/device-tree/model or /etc/nv_tegra_release: targets.detect_jetson)
+``auto`` picks TensorRT at the profile's precision: native ``tensorrt`` when importable (JetPack
+5/6), else onnxruntime's TensorRT execution provider (JetPack 4.6's Python 3.8 container, where the
+tensorrt bindings do not exist) with its engine cache.
 """
 import json
 import os
@@ -48,7 +48,7 @@ from .cards import DEFAULT_DATASET, official_name
 from .errors import BackendUnavailableError, BudgetExceededError, InputError, MeterEdgeError, UsageError
 from .runtime.backends import CPU_EP, CUDA_EP, TRT_EP
 from .runtime.models import cached_export_path
-from .targets import Profile, available_cores, detect_jetson, load_profile
+from .targets import JETSON_MODEL_ENV, Profile, available_cores, detect_jetson, jetson_model_unknown, load_profile
 
 BACKEND_CHOICES = ("auto", "onnxruntime", "tensorrt", "torch")
 HOST_NOTE = "host figures, not device fps"
@@ -517,17 +517,23 @@ def _trtexec_line(run: _BenchRun, path: Optional[Path]) -> Optional[str]:
 
 
 def _run_note(run: _BenchRun) -> str:
-    """The report's note: where the figures were measured, and what a host run emulates."""
+    """The report's note: where the figures were measured, what a host run emulates, and a Jetson
+    whose board is unknown."""
     prof, choice, device = run.prof, run.choice, run.device
     if run.on_board:
-        return "measured on the device (%s) with %s" % (device, _backend_label(choice))
-    if prof.is_jetson:
+        note = "measured on the device (%s) with %s" % (device, _backend_label(choice))
+    elif prof.is_jetson:
         cores = ("%d of its %d cores" % (run.threads, prof.cpu_cores) if run.threads is not None else
                  "this machine's GPU, not its own")
-        return ("%s: %s on %s, emulating %s (%s, %d MB budget); the paper's fps is PyTorch on "
+        note = ("%s: %s on %s, emulating %s (%s, %d MB budget); the paper's fps is PyTorch on "
                 "the board's GPU" % (HOST_NOTE, _backend_label(choice), _host_label(device), prof.name,
                                      cores, run.budget))
-    return "%s: %s on %s" % (HOST_NOTE, _backend_label(choice), _host_label(device))
+        if jetson_model_unknown(device):  # not guessed: Nano and TX1 share one nv_tegra_release
+            note += ("; this Jetson's board is unknown (/proc/device-tree/model is hidden, as in Docker): set %s "
+                     "to the board's model (docs/jetson.md)" % JETSON_MODEL_ENV)
+    else:
+        note = "%s: %s on %s" % (HOST_NOTE, _backend_label(choice), _host_label(device))
+    return note
 
 
 def _refuse_over_budget(report: BenchReport, run: _BenchRun, result: Dict[str, Any]) -> None:

@@ -384,12 +384,25 @@ def host_memory_mb() -> int:
     return 1
 
 
+# The board's model string (as /proc/device-tree/model gives it), for where that file cannot be
+# read: Docker masks /sys/firmware, so inside a container only the nv_tegra_release fallback is left.
+JETSON_MODEL_ENV = "METER_EDGE_JETSON_MODEL"
+# What detect_jetson returns on an L4T system whose board it cannot name (the nv_tegra_release fallback).
+UNKNOWN_JETSON = "NVIDIA Jetson"
+
+
 def detect_jetson() -> Optional[str]:
     """The board's model string when this is a Jetson (L4T), else None.
 
-    Reads /proc/device-tree/model (e.g. "NVIDIA Jetson Nano Developer Kit") and falls back to
-    /etc/nv_tegra_release, which every L4T image carries (also inside l4t-base containers).
+    Reads $METER_EDGE_JETSON_MODEL first (:data:`JETSON_MODEL_ENV`, set where /proc/device-tree is
+    hidden, as in a Docker container), then /proc/device-tree/model (e.g. "NVIDIA Jetson Nano
+    Developer Kit"), and falls back to /etc/nv_tegra_release, which every L4T image carries (also
+    inside l4t-base containers) but which does not name the board: "NVIDIA Jetson (L4T ...)", see
+    :func:`jetson_model_unknown`.
     """
+    override = os.environ.get(JETSON_MODEL_ENV, "").strip()
+    if override:
+        return override
     model = None
     try:
         with open("/proc/device-tree/model", "rb") as f:
@@ -404,8 +417,16 @@ def detect_jetson() -> Optional[str]:
                 first = f.readline().strip()
         except OSError:
             first = ""
-        return model or ("NVIDIA Jetson (L4T %s)" % first.lstrip("# ").split(",")[0] if first else "NVIDIA Jetson")
+        release = first.lstrip("# ").split(",")[0]
+        return model or ("%s (L4T %s)" % (UNKNOWN_JETSON, release) if first else UNKNOWN_JETSON)
     return None
+
+
+def jetson_model_unknown(device_model: Optional[str]) -> bool:
+    """True when ``device_model`` is :func:`detect_jetson`'s fallback: a Jetson whose board is not
+    known (no /proc/device-tree/model and no $METER_EDGE_JETSON_MODEL)."""
+    return bool(device_model) and (device_model == UNKNOWN_JETSON or
+                                   device_model.startswith(UNKNOWN_JETSON + " (L4T "))
 
 
 def default_profile_name(device_model: Optional[str] = None) -> str:

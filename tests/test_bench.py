@@ -434,3 +434,31 @@ def test_a_host_run_under_a_budget_too_small_for_tensorrt_has_no_trtexec_line(ti
     assert choice.backend == "onnxruntime" and _trtexec_line(run, Path(tiny_model)) is None
     line = _trtexec_line(dataclasses.replace(run, budget=2100), Path(tiny_model))
     assert "--workspace=525" in line and "--onnx=%s" % tiny_model in line
+
+
+def _stub_child(monkeypatch, **result):
+    """A measuring step that returns ``result`` over a plain finished run (no process, no GPU)."""
+    import meter_edge.bench as bench_mod
+
+    base = {"latencies_ms": [2.0, 2.0], "peak_rss_mb": 300.0, "input_shape": [1, 3, 64, 64],
+            "providers": ["CPUExecutionProvider"], "engine": None, "versions": {}}
+    monkeypatch.setattr(bench_mod, "_run_child", lambda spec, timeout_s: dict(base, **result))
+
+
+def test_an_unknown_jetson_is_an_emulation_whose_note_names_the_variable(tiny_model, monkeypatch):
+    # In Docker without METER_EDGE_JETSON_MODEL only nv_tegra_release is left: the board is not guessed.
+    import meter_edge.bench as bench_mod
+
+    _stub_child(monkeypatch)
+    monkeypatch.setattr(bench_mod, "_ort_providers", lambda: ["CPUExecutionProvider"])
+    monkeypatch.setattr(bench_mod, "detect_jetson", lambda: "NVIDIA Jetson (L4T R32 (release))")
+    r = run_benchmark("jetson-nano", model=tiny_model, runs=2, warmup=0)
+    assert r.emulated and r.tag == "EMULATED: host figures, not device fps"
+    assert r.device == "NVIDIA Jetson (L4T R32 (release))"
+    assert r.note.endswith("; this Jetson's board is unknown (/proc/device-tree/model is hidden, as in Docker): set "
+                           "METER_EDGE_JETSON_MODEL to the board's model (docs/jetson.md)")
+    assert "\n" not in r.note
+    monkeypatch.setattr(bench_mod, "detect_jetson", lambda: "NVIDIA Jetson TX1")       # known, another board
+    other = run_benchmark("jetson-nano", model=tiny_model, runs=2, warmup=0)
+    assert other.emulated and "unknown" not in other.note and "METER_EDGE_JETSON_MODEL" not in other.note
+    assert "unknown" not in run_benchmark("host", model=tiny_model, runs=2, warmup=0).note   # not a Jetson profile

@@ -1,10 +1,13 @@
 """Target profiles: the bundled files, lookup by name and path, and every kind of bad file."""
 import dataclasses
+import io
 import json
+import os
 from pathlib import Path
 
 import pytest
 
+import meter_edge.targets as targets
 from meter_edge.errors import ProfileError
 from meter_edge.targets import (Profile, available_cores, default_profile_name, host_memory_mb, list_profiles,
                                 load_profile, profile_dirs)
@@ -13,7 +16,6 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 PAPER = json.loads((SHARED / "spec" / "paper_results.json").read_text())
 NANO_TOML = (REPO / "profiles" / "jetson-nano.toml").read_text()
-
 
 def test_bundled_profiles_are_listed_and_load():
     assert list_profiles() == ["host", "jetson-nano", "jetson-nano-2gb", "jetson-orin-nano", "jetson-tx1"]
@@ -173,3 +175,71 @@ def test_default_profile_from_device_tree_model(model, expected):
 ])
 def test_a_board_matches_only_its_most_specific_profile(model, expected):
     assert [n for n in list_profiles() if load_profile(n).matches_device(model)] == expected
+
+
+# --- detect_jetson: /proc/device-tree/model, the nv_tegra_release fallback, METER_EDGE_JETSON_MODEL ------------
+
+NV_TEGRA_RELEASE = ("# R32 (release), REVISION: 7.1, GCID: 29818004, BOARD: t210ref, EABI: aarch64, "
+                    "DATE: Sat Feb 19 17:05:08 UTC 2022\n")
+
+
+@pytest.fixture
+def board_files(monkeypatch):
+    """Stand-in /proc/device-tree/model and /etc/nv_tegra_release: set ``files[path] = content``
+    (bytes or str); a path not in it does not exist."""
+    files = {}
+    real_open, real_exists = open, os.path.exists
+    watched = ("/proc/device-tree/model", "/etc/nv_tegra_release")
+
+    def fake_open(path, mode="r", *a, **k):
+        if path not in watched:
+            return real_open(path, mode, *a, **k)
+        if path not in files:
+            raise FileNotFoundError(2, "No such file or directory", path)
+        data = files[path]
+        return io.BytesIO(data) if "b" in mode else io.StringIO(data)
+
+    monkeypatch.setattr(targets, "open", fake_open, raising=False)  # the module's own name, not builtins
+    monkeypatch.setattr(targets.os.path, "exists", lambda p: p in files if p in watched else real_exists(p))
+    monkeypatch.delenv(targets.JETSON_MODEL_ENV, raising=False)
+    return files
+
+
+def test_detect_jetson_reads_the_device_tree_model_without_its_nul(board_files):
+    board_files["/proc/device-tree/model"] = b"NVIDIA Jetson Nano Developer Kit\x00"   # as the kernel gives it
+    board_files["/etc/nv_tegra_release"] = NV_TEGRA_RELEASE
+    assert targets.detect_jetson() == "NVIDIA Jetson Nano Developer Kit"
+    assert not targets.jetson_model_unknown(targets.detect_jetson())
+    assert default_profile_name() == "jetson-nano" and load_profile("jetson-nano").matches_device(
+        targets.detect_jetson())
+
+
+def test_detect_jetson_falls_back_to_nv_tegra_release_without_naming_the_board(board_files):
+    # Docker masks /sys/firmware: only nv_tegra_release is left, and "t210ref" is both the Nano and the TX1.
+    board_files["/etc/nv_tegra_release"] = NV_TEGRA_RELEASE
+    model = targets.detect_jetson()
+    assert model == "NVIDIA Jetson (L4T R32 (release))" and targets.jetson_model_unknown(model)
+    assert default_profile_name() == "host" and not load_profile("jetson-nano").matches_device(model)
+    board_files["/etc/nv_tegra_release"] = ""
+    assert targets.detect_jetson() == "NVIDIA Jetson" and targets.jetson_model_unknown("NVIDIA Jetson")
+
+
+def test_the_environment_names_the_board_first(board_files, monkeypatch):
+    board_files["/etc/nv_tegra_release"] = NV_TEGRA_RELEASE          # the container: no device tree
+    monkeypatch.setenv("METER_EDGE_JETSON_MODEL", "NVIDIA Jetson Nano Developer Kit")
+    assert targets.JETSON_MODEL_ENV == "METER_EDGE_JETSON_MODEL"
+    assert targets.detect_jetson() == "NVIDIA Jetson Nano Developer Kit"
+    assert default_profile_name() == "jetson-nano" and not targets.jetson_model_unknown(targets.detect_jetson())
+    board_files["/proc/device-tree/model"] = b"NVIDIA Jetson TX1\x00"   # read first even where the file exists
+    assert targets.detect_jetson() == "NVIDIA Jetson Nano Developer Kit"
+    monkeypatch.setenv("METER_EDGE_JETSON_MODEL", "NVIDIA Jetson TX1\n")
+    assert targets.detect_jetson() == "NVIDIA Jetson TX1"
+    monkeypatch.setenv("METER_EDGE_JETSON_MODEL", "")                 # empty: not set
+    assert targets.detect_jetson() == "NVIDIA Jetson TX1"
+
+
+def test_detect_jetson_on_a_host(board_files):
+    assert targets.detect_jetson() is None and default_profile_name() == "host"
+    assert not targets.jetson_model_unknown(None)
+    board_files["/proc/device-tree/model"] = b"Raspberry Pi 4 Model B Rev 1.4\x00"   # a device tree, not a Jetson
+    assert targets.detect_jetson() is None
