@@ -25,9 +25,9 @@ Host emulation: on a machine that is not the profile's board, onnxruntime's CPU 
 with intra-op threads = min(profile cores, cores available) under the profile's memory budget;
 the report says ``emulated: true`` and "host figures, not device fps". On a Jetson (detected
 from $METER_EDGE_JETSON_MODEL, /proc/device-tree/model or /etc/nv_tegra_release: targets.detect_jetson)
-``auto`` picks TensorRT at the profile's precision: native ``tensorrt`` when importable (JetPack
-5/6), else onnxruntime's TensorRT execution provider (JetPack 4.6's Python 3.8 container, where the
-tensorrt bindings do not exist) with its engine cache.
+``auto`` picks TensorRT at the profile's precision: native ``tensorrt`` when it and pycuda are
+importable (JetPack 5/6 with pycuda installed), else onnxruntime's TensorRT execution provider
+(JetPack 4.6's Python 3.8 container, where the tensorrt bindings do not exist) with its engine cache.
 """
 import json
 import os
@@ -54,8 +54,8 @@ BACKEND_CHOICES = ("auto", "onnxruntime", "tensorrt", "torch")
 HOST_NOTE = "host figures, not device fps"
 DEFAULT_VARIANT = "xxs"
 
-TENSORRT_MISSING = ("--backend tensorrt needs TensorRT's Python bindings (module tensorrt) and pycuda, which "
-                    "are not installed here: on JetPack 5/6 install python3-libnvinfer and `pip install pycuda`; "
+TENSORRT_MISSING = ("--backend tensorrt needs TensorRT's Python bindings (module tensorrt) and pycuda, which are "
+                    "not both installed here: on JetPack 5/6 install python3-libnvinfer and `pip install pycuda`; "
                     "on JetPack 4.6 the bindings exist only for python3.6, so use the Dockerfile.jetson image, "
                     "where --backend auto runs TensorRT through onnxruntime's TensorRT execution provider; on "
                     "this host use --backend onnxruntime")

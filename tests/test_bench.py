@@ -462,3 +462,23 @@ def test_an_unknown_jetson_is_an_emulation_whose_note_names_the_variable(tiny_mo
     other = run_benchmark("jetson-nano", model=tiny_model, runs=2, warmup=0)
     assert other.emulated and "unknown" not in other.note and "METER_EDGE_JETSON_MODEL" not in other.note
     assert "unknown" not in run_benchmark("host", model=tiny_model, runs=2, warmup=0).note   # not a Jetson profile
+
+
+def test_auto_takes_the_trt_ep_where_tensorrt_imports_without_pycuda(monkeypatch):
+    # JetPack 5/6: python3-libnvinfer without pycuda. Native TensorRT cannot run, so auto does not pick it.
+    import importlib.util
+
+    import meter_edge.bench as bench_mod
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: object() if name == "tensorrt" else
+                        None if name == "pycuda" else real(name, *a))
+    monkeypatch.setattr(bench_mod, "_ort_providers", lambda: ALL_EPS)
+    auto = bench_mod._backend_here("auto", "NVIDIA Jetson Orin Nano Developer Kit")
+    assert (auto.backend, auto.providers) == ("onnxruntime", tuple(ALL_EPS))
+    assert auto.reason == "Jetson detected: onnxruntime's TensorRT execution provider"
+    with pytest.raises(BackendUnavailableError, match=r"^--backend tensorrt needs TensorRT's Python bindings \(module "
+                                                      r"tensorrt\) and pycuda, which are not both installed here: on "
+                                                      r"JetPack 5/6 install python3-libnvinfer and `pip install "
+                                                      r"pycuda`"):
+        bench_mod._backend_here("tensorrt", "NVIDIA Jetson Orin Nano Developer Kit")

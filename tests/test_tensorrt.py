@@ -14,6 +14,7 @@ from meter_edge.runtime.backends import create_runner
 
 MIB = 1 << 20
 NO_TRT = importlib.util.find_spec("tensorrt") is None
+NO_NATIVE_TRT = NO_TRT or importlib.util.find_spec("pycuda") is None
 
 
 def test_importable_without_tensorrt():
@@ -22,7 +23,21 @@ def test_importable_without_tensorrt():
             "print(sorted(m for m in ('tensorrt', 'pycuda', 'torch') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
-    assert t.tensorrt_available() is (not NO_TRT)
+    assert t.tensorrt_available() is (not NO_NATIVE_TRT)
+
+
+def test_native_tensorrt_needs_pycuda_too(monkeypatch):
+    # JetPack 5/6 ship python3-libnvinfer without pycuda: TensorRT imports, the runner cannot run.
+    real = importlib.util.find_spec
+    here = {"tensorrt"}
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: object() if name in here else None if name in ("tensorrt", "pycuda")
+                        else real(name, *a))
+    assert t.tensorrt_available() is False
+    here.add("pycuda")
+    assert t.tensorrt_available() is True
+    here.discard("tensorrt")
+    assert t.tensorrt_available() is False
 
 
 @pytest.mark.parametrize("budget_mb,expected", [
@@ -174,8 +189,18 @@ class _FakeTrt:
 
     __version__ = "8.2.1.8"
 
-    def __init__(self, errors=(), blob=None, raises=None, parse_ok=True):
+    def __init__(self, errors=(), blob=None, raises=None, parse_ok=True, inputs=(("image", (1, 3, 64, 64)),)):
         fake = self
+
+        class Tensor:
+            def __init__(self, name, shape):
+                self.name, self.shape = name, shape
+
+        class Network:
+            num_inputs = len(inputs)
+
+            def get_input(self, i):
+                return Tensor(*inputs[i])
 
         class ILogger:
             def __init__(self):
@@ -218,7 +243,7 @@ class _FakeTrt:
                 fake.logger = logger
 
             def create_network(self, flags):
-                return object()
+                return Network()
 
             def create_builder_config(self):
                 return Config()
@@ -280,6 +305,17 @@ def test_other_build_failures_name_the_builder_error(onnx_file):
             "Internal Error: assertion")))
     with pytest.raises(InputError, match="cannot parse .*UNSUPPORTED_NODE.*--opset 13"):
         t.build_engine(onnx_file, precision="fp32", workspace=MIB, trt=_FakeTrt(parse_ok=False))
+
+
+def test_a_dynamic_batch_is_refused_before_building(onnx_file):
+    # No optimization profile is made, so a -1 dimension cannot build: say so, not "re-export with --opset 13".
+    trt = _FakeTrt(blob=b"engine", inputs=[("image", (-1, 3, 192, 256))])
+    with pytest.raises(UsageError) as err:
+        t.build_engine(onnx_file, precision="fp16", workspace=MIB, trt=trt)
+    assert str(err.value) == ("%s has a dynamic batch (input image has shape (-1, 3, 192, 256)) and native TensorRT "
+                              "here builds static engines: re-export without --dynamic-batch (or use --backend "
+                              "onnxruntime)" % onnx_file)
+    assert t.build_engine(onnx_file, precision="fp16", workspace=MIB, trt=_FakeTrt(blob=b"engine")) == b"engine"
 
 
 def _runner_with(execute_ok, v3=False):
@@ -350,3 +386,283 @@ def test_missing_tensorrt_is_one_line_with_install_hint(tmp_path):
             call()
         msg = str(err.value)
         assert "\n" not in msg and "tensorrt, which is not installed" in msg and "python3-libnvinfer" in msg
+
+
+# --- TensorRTRunner end to end against stand-in tensorrt (8.2) and pycuda modules (no GPU) -------------
+
+def _fake_trt82(outputs_first=False):
+    """``tensorrt`` and ``pycuda`` stand-ins with the TensorRT 8.2 Python API names the runner and
+    build_engine use (bindings API and execute_async_v2; no name-based tensor API, which came in
+    8.5; IBuilderConfig.max_workspace_size, no set_memory_pool_limit, which came in 8.4), and
+    pycuda.driver's calls. The "engine" has the ONNX graph's inputs and outputs (inputs first, or
+    outputs first with ``outputs_first``); running it computes the tiny model's ReduceMean over
+    channels in stand-in device memory, so a binding passed in the wrong place gives wrong numbers."""
+    import importlib.machinery
+    import json
+    import types
+
+    import numpy as np
+    import onnx
+
+    fake = types.SimpleNamespace(memory={}, executions=[], configs=[], synced=[], outputs_first=outputs_first)
+
+    def module(name, package=False):
+        mod = types.ModuleType(name)
+        mod.__spec__ = importlib.machinery.ModuleSpec(name, None, is_package=package)
+        if package:
+            mod.__path__ = []
+        return mod
+
+    trt = module("tensorrt")
+    trt.__version__ = "8.2.1.8"
+
+    class ILogger:
+        def __init__(self):
+            pass
+
+    class Logger(ILogger):
+        INTERNAL_ERROR, ERROR, WARNING, INFO, VERBOSE = 0, 1, 2, 3, 4
+
+        def __init__(self, min_severity=WARNING):
+            ILogger.__init__(self)
+
+        def log(self, severity, msg):
+            pass
+
+    class DataType:
+        FLOAT = "DataType.FLOAT"
+
+    class NetworkDefinitionCreationFlag:
+        EXPLICIT_BATCH = 0
+
+    class BuilderFlag:
+        FP16 = "BuilderFlag.FP16"
+
+    class ITensor:
+        def __init__(self, name, shape):
+            self.name, self.shape, self.dtype = name, shape, DataType.FLOAT
+
+    class INetworkDefinition:
+        def __init__(self):
+            self.inputs, self.outputs = [], []
+
+        @property
+        def num_inputs(self):
+            return len(self.inputs)
+
+        @property
+        def num_outputs(self):
+            return len(self.outputs)
+
+        def get_input(self, i):
+            return self.inputs[i]
+
+        def get_output(self, i):
+            return self.outputs[i]
+
+    def dims(value_info):
+        return tuple(d.dim_value if d.HasField("dim_value") else -1 for d in value_info.type.tensor_type.shape.dim)
+
+    class OnnxParser:
+        num_errors = 0
+
+        def __init__(self, network, logger):
+            self.network = network
+
+        def parse(self, model):
+            graph = onnx.load_from_string(bytes(model)).graph
+            self.network.inputs = [ITensor(v.name, dims(v)) for v in graph.input]
+            self.network.outputs = [ITensor(v.name, dims(v)) for v in graph.output]
+            return True
+
+    class IBuilderConfig:
+        max_workspace_size = 0
+
+        def __init__(self):
+            self.flags = []
+
+        def set_flag(self, flag):
+            self.flags.append(flag)
+
+    class Builder:
+        platform_has_fast_fp16 = True
+
+        def __init__(self, logger):
+            pass
+
+        def create_network(self, flags=0):
+            return INetworkDefinition()
+
+        def create_builder_config(self):
+            return IBuilderConfig()
+
+        def build_serialized_network(self, network, config):
+            fake.configs.append(config)
+            ins = [[x.name, True, list(x.shape)] for x in network.inputs]
+            outs = [[network.get_output(i).name, False, list(network.get_output(i).shape)]
+                    for i in range(network.num_outputs)]
+            return json.dumps({"bindings": outs + ins if outputs_first else ins + outs}).encode()
+
+    class IExecutionContext:
+        def __init__(self, engine):
+            self.engine = engine
+
+        def execute_async_v2(self, bindings, stream_handle):
+            fake.executions.append((list(bindings), stream_handle))
+            b = self.engine.bindings
+            i = next(k for k, (_, is_in, _) in enumerate(b) if is_in)
+            o = next(k for k, (_, is_in, _) in enumerate(b) if not is_in)
+            x = fake.memory[bindings[i]].view(np.float32).reshape(b[i][2])
+            fake.memory[bindings[o]][:] = x.mean(axis=1, keepdims=True).astype(np.float32).ravel().view(np.uint8)
+            return True
+
+    class ICudaEngine:
+        def __init__(self, bindings):
+            self.bindings = bindings
+
+        @property
+        def num_bindings(self):
+            return len(self.bindings)
+
+        def get_binding_name(self, i):
+            return self.bindings[i][0]
+
+        def binding_is_input(self, i):
+            return self.bindings[i][1]
+
+        def get_binding_shape(self, i):
+            return tuple(self.bindings[i][2])
+
+        def get_binding_dtype(self, i):
+            return DataType.FLOAT
+
+        def create_execution_context(self):
+            return IExecutionContext(self)
+
+    class Runtime:
+        def __init__(self, logger):
+            pass
+
+        def deserialize_cuda_engine(self, data):
+            return ICudaEngine(json.loads(bytes(data).decode())["bindings"])
+
+    def nptype(dtype):
+        return {DataType.FLOAT: np.float32}[dtype]
+
+    for cls in (ILogger, Logger, DataType, NetworkDefinitionCreationFlag, BuilderFlag, OnnxParser, Builder, Runtime):
+        setattr(trt, cls.__name__, cls)
+    trt.nptype = nptype
+
+    driver = module("pycuda.driver")
+
+    class DeviceAllocation:
+        def __init__(self, ptr):
+            self.ptr = ptr
+
+        def __int__(self):
+            return self.ptr
+
+    class Stream:
+        handle = 0x5
+
+        def synchronize(self):
+            fake.synced.append(True)
+
+    def mem_alloc(nbytes):
+        ptr = 0x1000 * (len(fake.memory) + 1)
+        fake.memory[ptr] = np.zeros(int(nbytes), np.uint8)
+        return DeviceAllocation(ptr)
+
+    def pagelocked_empty(shape, dtype):
+        return np.empty(shape, dtype)
+
+    def memcpy_htod_async(dest, src, stream=None):
+        fake.memory[int(dest)][:] = np.ascontiguousarray(src).ravel().view(np.uint8)
+
+    def memcpy_dtoh_async(dest, src, stream=None):
+        dest.view(np.uint8)[:] = fake.memory[int(src)]
+
+    driver.DeviceAllocation, driver.Stream = DeviceAllocation, Stream
+    driver.mem_alloc, driver.pagelocked_empty = mem_alloc, pagelocked_empty
+    driver.memcpy_htod_async, driver.memcpy_dtoh_async = memcpy_htod_async, memcpy_dtoh_async
+    pycuda = module("pycuda", package=True)
+    pycuda.driver = driver
+    fake.modules = {"tensorrt": trt, "pycuda": pycuda, "pycuda.driver": driver,
+                    "pycuda.autoinit": module("pycuda.autoinit")}
+    return fake
+
+
+@pytest.fixture(params=[False, True], ids=["inputs-first", "outputs-first"])
+def fake_trt82(request, monkeypatch):
+    """The stand-in TensorRT 8.2 and pycuda in sys.modules (a host: no board profile, no env override)."""
+    import meter_edge.targets as targets
+
+    fake = _fake_trt82(outputs_first=request.param)
+    for name, mod in fake.modules.items():
+        monkeypatch.setitem(sys.modules, name, mod)
+    monkeypatch.setattr(targets, "detect_jetson", lambda: None)
+    return fake
+
+
+def test_runner_end_to_end_on_tensorrt_82(fake_trt82, tmp_path):
+    import json
+
+    import numpy as np
+    import onnxruntime as ort
+    from tiny_onnx import carded_onnx
+
+    m = carded_onnx(tmp_path / "m.onnx", size=(64, 64))
+    r = t.TensorRTRunner(m, cache_dir=tmp_path / "eng")
+    assert (r.input_name, r.input_shape, r.output_names) == ("image", [1, 3, 64, 64], ["depth"])
+    io = [("image", True, (1, 3, 64, 64), np.float32), ("depth", False, (1, 1, 64, 64), np.float32)]
+    assert r._io == (io[::-1] if fake_trt82.outputs_first else io)      # the engine's binding order
+    assert (r.cache_hit, r.precision, r.providers, r.threads) == (False, "fp32", ["TensorRT"], None)
+    config = fake_trt82.configs[-1]
+    assert config.max_workspace_size == 512 * MIB and config.flags == []   # 8.2's attribute; fp32 card: no FP16
+    side = json.loads(r.engine_path.with_name(r.engine_path.name + ".json").read_text())
+    assert r.engine_path.parent == tmp_path / "eng" and side["tensorrt"] == "8.2.1.8" and side["precision"] == "fp32"
+    x = np.random.default_rng(0).standard_normal((1, 3, 64, 64)).astype(np.float32)
+    out = r.infer({"image": x})
+    ref = ort.InferenceSession(str(m), providers=["CPUExecutionProvider"]).run(None, {"image": x})[0]
+    np.testing.assert_allclose(out["depth"], ref, rtol=1e-5, atol=1e-6)
+    bindings, stream = fake_trt82.executions[-1]
+    assert bindings == [int(d) for d in r._dev] and stream == r.stream.handle and fake_trt82.synced
+    again = t.TensorRTRunner(m, cache_dir=tmp_path / "eng")
+    assert again.cache_hit is True and again.engine_path == r.engine_path and len(fake_trt82.configs) == 1
+    fp16 = t.TensorRTRunner(m, precision="fp16", cache_dir=tmp_path / "eng")
+    assert fp16.cache_hit is False and fp16.engine_path != r.engine_path
+    assert fake_trt82.configs[-1].flags == ["BuilderFlag.FP16"]
+
+
+def test_runner_metadata_has_the_onnx_card_and_the_engine_facts(fake_trt82, tmp_path):
+    import hashlib
+
+    import numpy as np
+    from tiny_onnx import carded_onnx
+
+    from meter_edge.cards import CARD_METADATA_KEY
+    from meter_edge.runtime.estimator import DepthEstimator
+
+    m = carded_onnx(tmp_path / "m.onnx", size=(64, 64), dataset="kitti")
+    meta = t.TensorRTRunner(m, cache_dir=tmp_path / "eng").metadata()
+    assert CARD_METADATA_KEY in meta and meta["onnx_sha256"] == hashlib.sha256(m.read_bytes()).hexdigest()
+    assert meta["precision"] == "fp32" and meta["tensorrt"] == "8.2.1.8"
+    est = DepthEstimator(m, backend="tensorrt", cache_dir=tmp_path / "eng")   # finds the card through the runner
+    assert est.has_embedded_card and est.card.dataset == "kitti" and tuple(est.card.input_size) == (64, 64)
+    assert est.predict(np.full((48, 80, 3), 128, np.uint8)).depth_m.shape == (48, 80)
+
+
+def test_a_dynamic_batch_file_is_refused_by_the_runner(fake_trt82, tmp_path):
+    import onnx
+    from tiny_onnx import carded_onnx
+
+    m = carded_onnx(tmp_path / "dyn.onnx", size=(64, 64))
+    model = onnx.load(str(m))
+    for v in (model.graph.input[0], model.graph.output[0]):
+        v.type.tensor_type.shape.dim[0].dim_param = "batch"           # as export --dynamic-batch writes it
+    onnx.save(model, str(m))
+    with pytest.raises(UsageError, match=r"dyn.onnx has a dynamic batch \(input image has shape \(-1, 3, 64, 64\)\) "
+                                         r"and native TensorRT here builds static engines: re-export without "
+                                         r"--dynamic-batch \(or use --backend onnxruntime\)$"):
+        t.TensorRTRunner(m, cache_dir=tmp_path / "eng")
+    assert fake_trt82.configs == [] and not list((tmp_path / "eng").glob("*.engine"))

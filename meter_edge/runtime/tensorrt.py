@@ -247,10 +247,12 @@ def ort_tensorrt_provider_options(precision: str, workspace: Optional[int] = Non
 
 
 def tensorrt_available() -> bool:
-    """True when ``import tensorrt`` would work (without importing it)."""
+    """True when native TensorRT can run here: ``tensorrt`` and ``pycuda`` both importable (checked
+    without importing them). JetPack 5/6 ship python3-libnvinfer without pycuda: then this is
+    False and ``--backend auto`` uses onnxruntime's TensorRT EP instead."""
     import importlib.util
 
-    return importlib.util.find_spec("tensorrt") is not None
+    return all(importlib.util.find_spec(m) is not None for m in ("tensorrt", "pycuda"))
 
 
 def _require_tensorrt():
@@ -317,6 +319,13 @@ def build_engine(onnx_path: Union[str, Path], *, precision: str, workspace: int,
         errors = [str(parser.get_error(i)) for i in range(parser.num_errors)]
         raise InputError("TensorRT cannot parse %s: %s; export with --opset 13 for JetPack 4.6"
                          % (onnx_path, "; ".join(errors[:3]) or "unknown error"))
+    for i in range(network.num_inputs):  # no optimization profile is made: a -1 dimension cannot build
+        tensor = network.get_input(i)
+        shape = tuple(int(d) for d in tensor.shape)
+        if any(d < 0 for d in shape):
+            raise UsageError("%s has a dynamic batch (input %s has shape %s) and native TensorRT here builds static "
+                             "engines: re-export without --dynamic-batch (or use --backend onnxruntime)"
+                             % (onnx_path, tensor.name, shape))
     config = builder.create_builder_config()
     set_workspace(config, trt, workspace)
     if precision == "fp16":
@@ -469,9 +478,13 @@ class TensorRTRunner:
         return out
 
     def metadata(self) -> Dict[str, str]:
-        """The sidecar facts of the engine (the ONNX model card stays in the .onnx)."""
+        """The ONNX file's ``metadata_props`` (its model card) with the engine's sidecar facts."""
+        from .backends import read_onnx_metadata
+
+        meta = read_onnx_metadata(self.path)
         side = self.engine_path.with_name(self.engine_path.name + ".json")
         try:
-            return {k: str(v) for k, v in json.loads(side.read_text()).items()}
+            meta.update({k: str(v) for k, v in json.loads(side.read_text()).items()})
         except (OSError, ValueError):
-            return {}
+            pass
+        return meta
