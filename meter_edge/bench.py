@@ -135,6 +135,8 @@ class BenchReport:
     fps_vs_paper (in ``to_dict()``): fps / paper_fps on the board itself; None when emulated (host
     CPU figures divided by the board GPU's would be a meaningless ratio) or without a paper figure.
     threads: intra-op CPU threads (onnxruntime, torch); None for native TensorRT (GPU, not applicable).
+    engine_built: True when this run built the TensorRT engine (its peak memory includes the build),
+    False when it loaded a cached one, None without TensorRT.
     """
 
     profile: str
@@ -160,6 +162,7 @@ class BenchReport:
     torch_in_process: bool
     trtexec: Optional[str] = None
     engine: Optional[Dict[str, Any]] = None
+    engine_built: Optional[bool] = None
     nvmap_mb: Optional[float] = None
     paper_power: Optional[str] = None
     versions: Dict[str, Optional[str]] = field(default_factory=dict)
@@ -473,7 +476,7 @@ def _assemble_report(run: _BenchRun, target: _BenchModel, result: Dict[str, Any]
     prof, choice, budget = run.prof, run.choice, run.budget
     paper = _paper_fps(prof, target.facts, target.size)
     trtexec = _trtexec_line(run, target.path)
-    note = _run_note(run)
+    note = _run_note(run, result.get("engine_built"))
     peak = float(result["peak_rss_mb"])
     nvmap = result.get("nvmap_mb")
     return BenchReport(
@@ -485,7 +488,8 @@ def _assemble_report(run: _BenchRun, target: _BenchModel, result: Dict[str, Any]
         peak_rss_mb=round(peak, 1), memory_budget_mb=budget, within_budget=budget_used_mb(peak, nvmap) <= budget,
         paper_fps=paper, paper_power=prof.paper_power if paper is not None else None,
         model=target.facts, torch_in_process=bool(result.get("torch_imported")), trtexec=trtexec,
-        engine=result.get("engine"), nvmap_mb=nvmap, versions=result.get("versions", {}),
+        engine=result.get("engine"), engine_built=result.get("engine_built"), nvmap_mb=nvmap,
+        versions=result.get("versions", {}),
         latencies_ms=[round(v, 4) for v in result["latencies_ms"]])
 
 
@@ -516,9 +520,9 @@ def _trtexec_line(run: _BenchRun, path: Optional[Path]) -> Optional[str]:
                                     tensorrt_version=run.prof.tensorrt, iterations=run.runs))
 
 
-def _run_note(run: _BenchRun) -> str:
-    """The report's note: where the figures were measured, what a host run emulates, and a Jetson
-    whose board is unknown."""
+def _run_note(run: _BenchRun, engine_built: Optional[bool] = None) -> str:
+    """The report's note: where the figures were measured, what a host run emulates, a Jetson
+    whose board is unknown, and a peak that includes building the TensorRT engine."""
     prof, choice, device = run.prof, run.choice, run.device
     if run.on_board:
         note = "measured on the device (%s) with %s" % (device, _backend_label(choice))
@@ -533,6 +537,9 @@ def _run_note(run: _BenchRun) -> str:
                      "to the board's model (docs/jetson.md)" % JETSON_MODEL_ENV)
     else:
         note = "%s: %s on %s" % (HOST_NOTE, _backend_label(choice), _host_label(device))
+    if engine_built:
+        note += "; this run built the TensorRT engine, so the peak memory includes the build: the next run loads " \
+                "the cached engine"
     return note
 
 
@@ -780,6 +787,9 @@ def _run_child(spec: Dict[str, Any], timeout_s: Optional[float]) -> Dict[str, An
         raise MeterEdgeError("the benchmark process failed (exit %s): %s" % (
             proc.returncode, tail[-1][:300] if tail else "no message"))
     if "error" in result:
+        # What the libraries logged before the failure (TensorRT's build log, onnxruntime's warnings):
+        # the messages point to it "above".
+        sys.stderr.write(proc.stderr.decode("utf-8", "replace"))
         import meter_edge.errors as errors_mod
 
         cls = getattr(errors_mod, result["error"], MeterEdgeError)
@@ -873,8 +883,13 @@ def _measure(spec: Dict[str, Any]) -> Dict[str, Any]:
         if TRT_EP in spec["providers"]:  # the TensorRT EP's options come from the runner's one definition
             trt_kw = {"precision": spec["precision"], "workspace": spec["workspace"], "cache_dir": spec.get("cache_dir")}
         runner = OnnxRuntimeRunner(spec["model"], providers=spec["providers"], threads=spec["threads"], **trt_kw)
+        if TRT_EP in spec["providers"] and TRT_EP not in runner.providers:  # ORT drops an EP it cannot create
+            raise BackendUnavailableError(
+                "onnxruntime could not create its %s and would run on %s instead: see onnxruntime's warning above "
+                "(in Docker, run with --runtime nvidia -e NVIDIA_REQUIRE_JETPACK=csv-mounts=all so TensorRT's "
+                "libraries are mounted)" % (TRT_EP, ", ".join(runner.providers) or "no provider"))
         if runner.trt_options is not None:
-            engine = {"path": runner.trt_options["trt_engine_cache_path"], "cache_hit": None}
+            engine = {"path": runner.trt_options["trt_engine_cache_path"], "cache_hit": runner.trt_engine_cached}
         shape = [int(d) if isinstance(d, int) else 1 for d in runner.input_shape]
     check("model loading")
     x = np.random.default_rng(0).standard_normal(shape).astype(np.float32)
@@ -898,6 +913,7 @@ def _measure(spec: Dict[str, Any]) -> Dict[str, Any]:
     return {"latencies_ms": lat, "peak_rss_mb": read_peak_rss_mb(), "input_shape": shape,
             "providers": list(getattr(runner, "providers", [])), "torch_imported": "torch" in sys.modules,
             "engine": engine, "versions": versions,
+            "engine_built": None if engine is None or engine["cache_hit"] is None else not engine["cache_hit"],
             "nvmap_mb": (nvmap1 - nvmap0) if nvmap0 is not None and nvmap1 is not None else None}
 
 

@@ -57,6 +57,7 @@ def test_host_emulation_report(tiny_model):
     assert d["fps_vs_paper"] is None
     assert d["paper_power"] is None and d["profile_kind"] == "jetson"  # no paper figure, so no paper power
     assert d["budget_used_mb"] == d["peak_rss_mb"] and d["nvmap_mb"] is None  # no nvmap on a host
+    assert d["engine_built"] is None and d["engine"] is None and "engine" not in r.note   # no TensorRT here
     assert r.tag == "EMULATED: host figures, not device fps"
     assert dataclasses.replace(r, emulated=False).tag is None  # on the board itself
     json.dumps(d)
@@ -445,6 +446,20 @@ def _stub_child(monkeypatch, **result):
     monkeypatch.setattr(bench_mod, "_run_child", lambda spec, timeout_s: dict(base, **result))
 
 
+BUILT = ("; this run built the TensorRT engine, so the peak memory includes the build: the next run loads the "
+         "cached engine")
+
+
+@pytest.mark.parametrize("built", [True, False])
+def test_a_run_that_built_the_engine_says_its_peak_includes_the_build(tiny_model, fake_native_trt, monkeypatch,
+                                                                      built):
+    _stub_child(monkeypatch, providers=["TensorRT"], engine={"path": "e.engine", "cache_hit": not built},
+                engine_built=built)
+    r = run_benchmark("jetson-nano", model=tiny_model, backend="tensorrt", runs=2, warmup=0)
+    assert r.engine_built is built and r.to_dict()["engine_built"] is built
+    assert r.note.endswith(BUILT) is built and r.note.count(BUILT) == int(built) and "\n" not in r.note
+
+
 def test_an_unknown_jetson_is_an_emulation_whose_note_names_the_variable(tiny_model, monkeypatch):
     # In Docker without METER_EDGE_JETSON_MODEL only nv_tegra_release is left: the board is not guessed.
     import meter_edge.bench as bench_mod
@@ -482,3 +497,27 @@ def test_auto_takes_the_trt_ep_where_tensorrt_imports_without_pycuda(monkeypatch
                                                       r"JetPack 5/6 install python3-libnvinfer and `pip install "
                                                       r"pycuda`"):
         bench_mod._backend_here("tensorrt", "NVIDIA Jetson Orin Nano Developer Kit")
+
+
+def test_a_failed_measurement_shows_what_the_libraries_logged(monkeypatch, capsys):
+    # The measuring process's stderr (onnxruntime's warning, TensorRT's build log) is what its
+    # messages point to ("see ... above"): a failed run passes it on before the one-line error.
+    import subprocess
+
+    import meter_edge.bench as bench_mod
+
+    warning = ("2024-01-01 00:00:00.0 [W:onnxruntime:Default, onnxruntime_pybind_state.cc:541] Failed to create "
+               "TensorrtExecutionProvider. Please reference https://onnxruntime.ai/docs/execution-providers/"
+               "TensorRT-ExecutionProvider.html#requirements to ensure all dependencies are met.\n")
+
+    def child(argv, input, **kw):
+        spec = json.loads(input.decode())
+        with open(spec["result_path"], "w") as f:
+            json.dump({"error": "BackendUnavailableError", "message": "onnxruntime could not create its "
+                                                                     "TensorrtExecutionProvider"}, f)
+        return subprocess.CompletedProcess(argv, 0, b"", warning.encode())
+
+    monkeypatch.setattr(bench_mod.subprocess, "run", child)
+    with pytest.raises(BackendUnavailableError, match=r"^onnxruntime could not create its TensorrtExecutionProvider$"):
+        bench_mod._run_child({"backend": "onnxruntime"}, None)
+    assert capsys.readouterr().err == warning

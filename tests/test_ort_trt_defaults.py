@@ -13,7 +13,7 @@ import pytest
 
 import meter_edge.runtime.backends as backends
 import meter_edge.targets as targets
-from meter_edge.errors import UsageError
+from meter_edge.errors import BackendUnavailableError, UsageError
 from meter_edge.runtime import tensorrt as t
 from tiny_onnx import carded_onnx
 
@@ -96,7 +96,7 @@ def test_given_trt_options_are_used_as_is(fake_trt_ep, tmp_path, meter_home):
 def test_no_trt_ep_no_trt_options(tmp_path, meter_home):
     m = carded_onnx(tmp_path / "m.onnx")
     r = backends.OnnxRuntimeRunner(m, providers=["cpu"], precision="fp16")   # no effect without the EP
-    assert r.trt_options is None and r.providers == [CPU]
+    assert r.trt_options is None and r.providers == [CPU] and r.trt_engine_cached is None
     assert not (Path(str(meter_home)) / "engines").exists()
 
 
@@ -141,8 +141,50 @@ def test_bench_measures_with_the_same_options(fake_trt_ep, tmp_path, monkeypatch
             "cache_dir": str(tmp_path / "eng"), "profile_name": "jetson-nano"}
     result = bench._measure(spec)
     folder = tmp_path / "eng" / "ort-trt" / "fp16-ws525mb" / _sha16(m)
-    assert result["engine"] == {"path": str(folder), "cache_hit": None} and folder.is_dir()
+    # an empty engine cache: this session builds the engine, and its peak memory includes the build
+    assert result["engine"] == {"path": str(folder), "cache_hit": False} and folder.is_dir()
+    assert result["engine_built"] is True
     assert _trt_options(fake_trt_ep) == t.ort_tensorrt_provider_options("fp16", 525 * MIB, tmp_path / "eng",
                                                                         onnx_sha256=hashlib.sha256(m.read_bytes())
                                                                         .hexdigest())
     assert len(result["latencies_ms"]) == 2
+    # what ORT's TensorRT EP leaves there (no real EP here: a stand-in file): the next run loads it
+    (folder / "TensorrtExecutionProvider_TRTKernel_graph_tiny_1234_0_0.engine").write_bytes(b"engine")
+    again = bench._measure(spec)
+    assert again["engine"] == {"path": str(folder), "cache_hit": True} and again["engine_built"] is False
+
+
+def test_the_runner_says_whether_the_trt_ep_finds_a_cached_engine(fake_trt_ep, tmp_path, meter_home):
+    m = carded_onnx(tmp_path / "m.onnx")
+    r = backends.OnnxRuntimeRunner(m, cache_dir=tmp_path / "eng")
+    assert r.trt_engine_cached is False
+    folder = Path(r.trt_options["trt_engine_cache_path"])
+    (folder / "x.profile").write_bytes(b"")                        # not an engine
+    assert backends.OnnxRuntimeRunner(m, cache_dir=tmp_path / "eng").trt_engine_cached is False
+    (folder / "x.engine").write_bytes(b"engine")
+    assert backends.OnnxRuntimeRunner(m, cache_dir=tmp_path / "eng").trt_engine_cached is True
+    off = {"trt_engine_cache_enable": "False", "trt_engine_cache_path": str(folder)}   # no cache: always built
+    assert backends.OnnxRuntimeRunner(m, provider_options={TRT: off}).trt_engine_cached is False
+    assert t.ort_trt_engine_cached(dict(off, trt_engine_cache_enable="True")) is True
+
+
+def test_bench_fails_when_onnxruntime_drops_the_trt_ep(tmp_path, meter_home, monkeypatch):
+    # A real CPU session asked for the TensorRT EP: onnxruntime warns and drops it (as it does on a
+    # board where it cannot create the EP), and would run on the CPU; bench refuses to report that as TensorRT.
+    import meter_edge.bench as bench
+
+    monkeypatch.setattr(backends, "choose_providers", lambda requested=None: [TRT, CPU])
+    monkeypatch.setattr(targets, "detect_jetson", lambda: None)
+    m = carded_onnx(tmp_path / "m.onnx")
+    with pytest.warns(UserWarning, match="TensorrtExecutionProvider"):
+        runner = backends.OnnxRuntimeRunner(m, providers=[TRT, CPU], cache_dir=tmp_path / "eng")
+    assert runner.providers == [CPU] and runner.trt_options is not None    # asked for, not created
+    spec = {"backend": "onnxruntime", "providers": [TRT, CPU], "model": str(m), "precision": "fp16",
+            "threads": 1, "runs": 2, "warmup": 0, "budget_mb": 1 << 20, "workspace": 525 * MIB,
+            "cache_dir": str(tmp_path / "eng"), "profile_name": "jetson-nano"}
+    with pytest.warns(UserWarning), pytest.raises(BackendUnavailableError) as err:
+        bench._measure(spec)
+    assert str(err.value) == (
+        "onnxruntime could not create its TensorrtExecutionProvider and would run on CPUExecutionProvider instead: "
+        "see onnxruntime's warning above (in Docker, run with --runtime nvidia -e "
+        "NVIDIA_REQUIRE_JETPACK=csv-mounts=all so TensorRT's libraries are mounted)")

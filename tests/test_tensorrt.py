@@ -666,3 +666,21 @@ def test_a_dynamic_batch_file_is_refused_by_the_runner(fake_trt82, tmp_path):
                                          r"--dynamic-batch \(or use --backend onnxruntime\)$"):
         t.TensorRTRunner(m, cache_dir=tmp_path / "eng")
     assert fake_trt82.configs == [] and not list((tmp_path / "eng").glob("*.engine"))
+
+
+def test_bench_says_when_native_tensorrt_built_the_engine(fake_trt82, tmp_path):
+    # bench's measuring step: the first run builds the engine (its peak includes the build), the next loads it.
+    import meter_edge.bench as bench
+    from tiny_onnx import carded_onnx
+
+    m = carded_onnx(tmp_path / "m.onnx", size=(64, 64))
+    spec = {"backend": "tensorrt", "providers": [], "model": str(m), "precision": "fp16", "threads": None,
+            "runs": 2, "warmup": 1, "budget_mb": 1 << 20, "workspace": 525 * MIB, "cache_dir": str(tmp_path / "eng"),
+            "profile_name": "jetson-nano"}
+    first = bench._measure(spec)
+    assert first["engine_built"] is True and first["engine"]["cache_hit"] is False
+    assert first["providers"] == ["TensorRT"] and first["input_shape"] == [1, 3, 64, 64]
+    assert len(first["latencies_ms"]) == 2 and len(fake_trt82.executions) == 3
+    second = bench._measure(spec)
+    assert second["engine_built"] is False and second["engine"] == dict(first["engine"], cache_hit=True)
+    assert len(fake_trt82.configs) == 1 and fake_trt82.configs[0].max_workspace_size == 525 * MIB

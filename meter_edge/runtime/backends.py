@@ -123,7 +123,9 @@ class OnnxRuntimeRunner:
     which defaults to the model card's (an fp32 ONNX stays fp32 unless asked), workspace
     ``workspace`` bytes, default :func:`meter_edge.runtime.tensorrt.default_workspace` (the board
     profile's, else 512 MiB, not ORT's 1 GiB). ``precision``/``workspace``/``cache_dir`` have no
-    effect without the TensorRT EP. ``trt_options`` holds what the EP got (None without it).
+    effect without the TensorRT EP. ``trt_options`` holds what the EP got (None without it);
+    ``trt_engine_cached`` whether its engine cache held an engine before the session was created
+    (True: loaded, False: this session builds it; None without the EP).
 
     ``providers`` in the order given, the ones available here (onnxruntime's own rule): those
     skipped are in ``skipped_providers`` and ``provider_note`` (one line, for the caller's notes:
@@ -153,6 +155,7 @@ class OnnxRuntimeRunner:
         self.provider_note = skipped_providers_note(self.skipped_providers, chosen)  # the caller reports it
         provider_options = dict(provider_options or {})
         self.trt_options = None  # type: Optional[Dict[str, Any]]
+        self.trt_engine_cached = None  # type: Optional[bool]
         if TRT_EP in chosen:
             if TRT_EP not in provider_options:
                 provider_options[TRT_EP] = default_trt_ep_options(path, precision, workspace, cache_dir)
@@ -166,6 +169,9 @@ class OnnxRuntimeRunner:
                 raise UsageError("give the TensorRT EP either provider_options or precision/workspace/cache_dir, "
                                  "not both")
             self.trt_options = dict(provider_options[TRT_EP])
+            from .tensorrt import ort_trt_engine_cached
+
+            self.trt_engine_cached = ort_trt_engine_cached(self.trt_options)  # before the session builds one
         plist = [(p, provider_options[p]) if p in provider_options else p for p in chosen]
         try:
             self.session = ort.InferenceSession(str(path), sess_options=opts, providers=plist)

@@ -246,6 +246,15 @@ def ort_tensorrt_provider_options(precision: str, workspace: Optional[int] = Non
     }
 
 
+def ort_trt_engine_cached(options: Dict[str, Any]) -> bool:
+    """True when the engine cache of these TensorRT EP options already holds an engine (a
+    ``*.engine`` file in ``trt_engine_cache_path``), so a session loads it instead of building one.
+    False with the cache off or empty. Call it before the session is created."""
+    if str(options.get("trt_engine_cache_enable", "")).lower() not in ("true", "1"):
+        return False
+    return any(Path(str(options.get("trt_engine_cache_path") or ".")).glob("*.engine"))
+
+
 def tensorrt_available() -> bool:
     """True when native TensorRT can run here: ``tensorrt`` and ``pycuda`` both importable (checked
     without importing them). JetPack 5/6 ship python3-libnvinfer without pycuda: then this is
