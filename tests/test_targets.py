@@ -3,6 +3,7 @@ import dataclasses
 import io
 import json
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -16,6 +17,26 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 PAPER = json.loads((SHARED / "spec" / "paper_results.json").read_text())
 NANO_TOML = (REPO / "profiles" / "jetson-nano.toml").read_text()
+JETSON_MD = (SHARED / "spec" / "jetson.md").read_text()
+
+
+def _spec_table(heading, first_column):
+    """{field: [cells]} of the markdown table under ``heading`` in spec/jetson.md (field = first cell)."""
+    text = JETSON_MD[JETSON_MD.index(heading):]
+    rows = {}
+    for line in text.splitlines()[1:]:
+        if line.startswith("#"):
+            break
+        if line.startswith("|") and not line.startswith("|---"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            rows[cells[0]] = cells[1:]
+    assert first_column in rows, (heading, sorted(rows))
+    return rows
+
+
+def _first_int(pattern, text):
+    return int(re.search(pattern, text).group(1))
+
 
 def test_bundled_profiles_are_listed_and_load():
     assert list_profiles() == ["host", "jetson-nano", "jetson-nano-2gb", "jetson-orin-nano", "jetson-tx1"]
@@ -27,16 +48,33 @@ def test_bundled_profiles_are_listed_and_load():
 
 
 def test_jetson_nano_facts_from_jetson_md():
+    # The numbers are read from ../shared/spec/jetson.md (and the paper's memory note), not copied here.
+    hw = _spec_table("### 1.1 Legacy targets", "CPU")                  # columns: TX1, Nano 4GB, Nano 2GB
+    stack = _spec_table("## 2. Last software stack", "4.6.1")         # JetPack -> L4T, TRT, cuDNN, CUDA
+    modern = _spec_table("### 1.3 Modern comparison targets", "CPU")  # columns: Xavier NX, Orin Nano
+    opsets = re.search(r"parser \"supports operators up to Opset (\d+)\"; 8\.4\+ goes up to (\d+)", JETSON_MD)
+    budget_mb = int(float(re.search(r"less than ([\d.]+) GB", PAPER["memory_note"]).group(1)) * 1000)
+    for col, name in ((0, "jetson-tx1"), (1, "jetson-nano")):
+        p = load_profile(name)
+        assert p.cpu_cores == _first_int(r"^(\d+)×", hw["CPU"][col])
+        assert (p.gpu_arch, p.cuda_cores) == (hw["GPU"][col].split(",")[0],
+                                              _first_int(r"(\d+) CUDA cores", hw["GPU"][col]))
+        assert p.compute_capability == hw["Compute capability"][col].split()[0]
+        assert p.memory_total_mb == _first_int(r"RAM x/(\d+)MB", hw["Memory the OS sees"][col])  # tegrastats
+        assert p.cpu_max_mhz == _first_int(r"(?:@|^)(\d{4})", hw["CPU max clock"][col])
+        assert p.memory_budget_mb == budget_mb                              # the paper's "< 2.1 GB"
+        assert (p.tensorrt, p.cudnn, p.cuda) == tuple(stack["4.6.1"][1:4])
+        assert p.max_opset == int(opsets.group(1))
+        assert p.python_system == re.search(r"System Python is \*\*3\.6\*\*, actually (3\.6\.\d+)", JETSON_MD).group(1)
+        assert "**INT8 is not supported.**" in JETSON_MD and p.int8 is False
     p = load_profile("jetson-nano")
-    assert (p.cpu_cores, p.cuda_cores, p.compute_capability, p.gpu_arch) == (4, 128, "5.3", "Maxwell")
-    assert (p.memory_total_mb, p.memory_budget_mb) == (3964, 2100)  # tegrastats; paper's "< 2.1 GB"
-    assert p.max_opset == 13 and p.tensorrt == "8.2.1" and p.cuda == "10.2"
-    assert p.precisions == ("fp32", "fp16") and p.default_precision == "fp16" and p.int8 is False
-    assert (p.python_system, p.python_runtime) == ("3.6.9", "3.8")
-    tx1 = load_profile("jetson-tx1")
-    assert (tx1.cpu_cores, tx1.cuda_cores, tx1.cpu_max_mhz, tx1.memory_total_mb) == (4, 256, 1734, 3984)
+    assert (p.cpu_cores, p.cuda_cores, p.compute_capability, p.memory_total_mb) == (4, 128, "5.3", 3964)  # parsed
+    assert p.precisions == ("fp32", "fp16") and p.default_precision == "fp16"   # meter-edge's choice: FP16 on sm_53
+    assert p.python_runtime == "3.8"                                             # the runtime's, not a board fact
     orin = load_profile("jetson-orin-nano")
-    assert (orin.cpu_cores, orin.compute_capability, orin.max_opset, orin.int8) == (6, "8.7", 17, True)
+    assert orin.cpu_cores == _first_int(r"^(\d+)×", modern["CPU"][1])
+    assert orin.compute_capability == modern["Compute capability"][1].split()[0]
+    assert orin.max_opset == int(opsets.group(2)) and orin.int8 is modern["INT8"][1].startswith("yes")
 
 
 @pytest.mark.parametrize("board", ["jetson-tx1", "jetson-nano"])
