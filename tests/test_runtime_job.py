@@ -71,3 +71,49 @@ def test_a_tiny_image_gets_a_note_that_its_depth_is_unreliable(nyu_xxs_onnx, tmp
     assert tiny.ok and tiny.notes == ["a 30x40 input (HxW) is upsampled to the model's 192x256: its depth is "
                                       "unreliable"]
     assert full.notes == []
+
+
+def test_ctrl_c_during_the_images_starts_no_video_after_them(nyu_xxs_onnx, tmp_path):
+    import signal
+    import threading
+
+    import cv2
+
+    main = threading.main_thread().ident
+    steps = [0]
+
+    class Bar:
+        def __init__(self, total, what, hide):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def advance(self):
+            steps[0] += 1
+            if steps[0] == 2:
+                signal.pthread_kill(main, signal.SIGINT)
+
+        def __exit__(self, *exc):
+            pass
+
+    small = cv2.resize(cv2.imread(str(IMG)), (64, 48), interpolation=cv2.INTER_AREA)
+    images = []
+    for k in range(12):
+        p = tmp_path / ("img%02d.png" % k)
+        cv2.imwrite(str(p), np.roll(small, k, axis=1))
+        images.append(str(p))
+    video = tmp_path / "clip.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    for _ in range(5):
+        w.write(small)
+    w.release()
+    req = job.InferRequest(inputs=images + [str(video)], model=nyu_xxs_onnx, output_dir=tmp_path / "out",
+                           options=batch.OutputOptions(depth_png=False, color=False), threads=1)
+    out = job.run_infer(req, bar=Bar)
+    n = len(out.report.items)
+    assert out.exit_code == 130 and out.interrupted and 2 <= n < 12
+    assert [it.input for it in out.report.items] == images[:n]
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["img%02d.npy" % k for k in range(n)]
+    assert out.failure() == ("interrupted after %d of 13 inputs: every file written is complete, the rest was not "
+                             "started" % n)

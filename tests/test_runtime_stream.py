@@ -103,31 +103,82 @@ def test_bare_fps_is_positive(est, images):
     assert measure_bare_fps(est, images[0], frames=3, warmup=1) > 0
 
 
-def test_ctrl_c_ends_a_stream_and_keeps_the_recording(est, images, tmp_path):
-    """A real SIGINT to the main thread (what Ctrl-C sends) mid-stream: queued frames finish,
-    the video is closed and playable, nothing partial is left."""
+def _sigint_at(step):
+    """A progress callback that sends a real SIGINT (what Ctrl-C sends) to the main thread."""
     import signal
     import threading
 
-    from meter_edge.runtime.batch import OutputOptions, run_video
-
-    small = [cv2.resize(im, (160, 120), interpolation=cv2.INTER_AREA) for im in images]
-    path = make_video(tmp_path / "long.avi", small * 15)  # 60 frames
     main = threading.main_thread().ident
+    seen = [0]
 
-    def progress(i):
-        if i == 3:
+    def progress(_):
+        seen[0] += 1
+        if seen[0] == step:
             signal.pthread_kill(main, signal.SIGINT)
 
+    return progress
+
+
+def _video_frames(path):
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            return frames
+        frames.append(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+
+
+def test_ctrl_c_ends_a_stream_and_keeps_a_contiguous_recording(est, images, tmp_path):
+    """Ctrl-C mid-stream: the video is closed and playable, nothing partial is left, and what was
+    written is frames 0..n-1 of the source, by content (the frame being inferred when the
+    signal came is not dropped from the middle with the frames behind it written)."""
+    from meter_edge.runtime.batch import OutputOptions, run_video
+    from meter_edge.runtime.colormap import colorize_for
+
+    small = [cv2.resize(im, (160, 120), interpolation=cv2.INTER_AREA) for im in images]
+    # 60 frames, each unlike its neighbours (another image, shifted): a gap would show.
+    path = make_video(tmp_path / "long.avi", [np.roll(small[k % 4], 2 * k, axis=1) for k in range(60)])
+    source = [f for f in _video_frames(path)]
     out = tmp_path / "out"
     out.mkdir()
-    report = run_video(est, VideoSource(path), "long", out, OutputOptions(), progress=progress)
+    opts = OutputOptions(frames=True, depth_png=False, color=False)
+    report = run_video(est, VideoSource(path), "long", out, opts, progress=_sigint_at(4))
     assert report.stream.interrupted
     n = report.items[0].frames
-    assert 4 <= n < 60
-    cap = cv2.VideoCapture(str(out / "long_color.avi"))
-    got = 0
-    while cap.read()[0]:
-        got += 1
-    assert got == n
-    assert sorted(p.name for p in out.iterdir()) == ["long_color.avi"]
+    assert 4 <= n < 60 and report.stream.frames == n and report.items[0].files == n + 1
+    assert sorted(p.name for p in out.iterdir()) == ["long_color.avi", "long_frames"]
+    assert sorted(p.name for p in (out / "long_frames").iterdir()) == ["%06d.npy" % k for k in range(n)]
+    for k in range(n):
+        np.testing.assert_array_equal(np.load(str(out / "long_frames" / ("%06d.npy" % k))),
+                                      est.predict(source[k]).depth_m)
+    written = _video_frames(out / "long_color.avi")
+    assert len(written) == n
+    colours = [colorize_for(est.predict(source[k]).depth_m, est.card, "card").astype(int) for k in range(n + 1)]
+    for k in range(n):  # MJPG is lossy: frame k is source frame k's colour map, not its neighbour's
+        own = np.abs(written[k].astype(int) - colours[k]).mean()
+        assert own < 8 and own < np.abs(written[k].astype(int) - colours[k + 1]).mean() / 2
+
+
+def test_ctrl_c_in_a_batch_writes_exactly_the_first_images(est, images, tmp_path):
+    from meter_edge.runtime.batch import OutputOptions, run_images
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    paths = []
+    for k in range(16):
+        p = folder / ("img%02d.png" % k)
+        cv2.imwrite(str(p), cv2.cvtColor(np.roll(cv2.resize(images[k % 4], (128, 96)), 3 * k, axis=1),
+                                         cv2.COLOR_RGB2BGR))
+        paths.append(p)
+    out = tmp_path / "out"
+    out.mkdir()
+    opts = OutputOptions(depth_png=False, color=False)
+    report = run_images(est, paths, out, opts, progress=_sigint_at(3))
+    assert report.stream.interrupted
+    n = len(report.items)
+    assert 3 <= n < 16 and report.ok_count == n and report.stream.frames == n
+    assert [it.input for it in report.items] == [str(p) for p in paths[:n]]
+    assert sorted(p.name for p in out.iterdir()) == ["img%02d.npy" % k for k in range(n)]
+    for k in range(n):
+        np.testing.assert_array_equal(np.load(str(out / ("img%02d.npy" % k))), est.predict(read_image(paths[k])).depth_m)

@@ -247,6 +247,8 @@ def _run(estimator: Any, plan: batch.InputPlan, sources: List[Any], out_dir: Pat
 
                 batch.run_images(estimator, plan.images, out_dir, opts, progress=progress, report=report)
         for video, stem in sources:
+            if report.stream.interrupted:
+                return  # Ctrl-C: what was written stays a prefix of the inputs; the rest is not started
             if video.is_camera:
                 say("recording %s: Ctrl-C stops" % video.name)
             with bar(video.frame_count, "%s frames" % Path(video.name).name, False) as shown:

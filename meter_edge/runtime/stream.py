@@ -157,8 +157,9 @@ def run_stream(estimator: Any, source: Iterable[SourceItem], sink: Sink, *,
     thread) and ``on_error(key, exc)`` for every item the source could not read.
 
     A MeterEdgeError or any other exception in a stage stops the run and is raised here after
-    all threads have ended. Ctrl-C stops reading, lets queued frames finish and returns with
-    ``interrupted`` set (a camera recording is ended this way).
+    all threads have ended. Ctrl-C stops reading and returns with ``interrupted`` set (a camera
+    recording is ended this way): the frames already inferred are written, the one being
+    inferred and those queued behind it are not, so the sink has seen a prefix of the source.
     """
     if queue_size < 1:
         raise ValueError("queue_size must be at least 1")
@@ -238,6 +239,8 @@ def run_stream(estimator: Any, source: Iterable[SourceItem], sink: Sink, *,
                 item = _get(q_in, stop)
                 if item is _END:
                     break
+                if report.interrupted:
+                    continue  # after Ctrl-C: drained (the reader can end), never written
                 key, image, x, timings = item
                 raw = None
                 if x is not None:
@@ -247,8 +250,12 @@ def run_stream(estimator: Any, source: Iterable[SourceItem], sink: Sink, *,
                 if not _put(q_out, (key, image, raw, timings), stop):
                     break
             except KeyboardInterrupt:
+                # The item in hand may be lost (the interrupt can land anywhere in this loop), so
+                # nothing after it is written either: what was written stays a contiguous prefix
+                # of the source (no gap in a video, no missing image in the middle). Items
+                # already handed to the writer finish; the reader ends after its current one.
                 report.interrupted = True
-                no_more.set()  # the reader ends after its current frame; queued frames finish
+                no_more.set()
     except BaseException as exc:
         errors.append(exc)
         stop.set()
