@@ -1,4 +1,6 @@
 """Image decoding with clear errors, atomic writers, the video writer and the sample image."""
+import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -164,6 +166,55 @@ def test_video_writer_renames_at_close_and_abort_deletes(tmp_path):
             w.write(frames[0])
             raise RuntimeError("stream failed")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["v.avi"]
+
+
+class _FullDisk:
+    """A stand-in for cv2.VideoWriter on a disk that fills up: a real writer whose file is cut
+    to ``keep`` of its bytes at release (cv2.VideoWriter reports no write error)."""
+
+    real = cv2.VideoWriter
+
+    def __init__(self, keep):
+        self.keep = keep
+
+    def __call__(self, path, *args):
+        stand_in = self
+
+        class Writer:
+            def __init__(self):
+                self.w = stand_in.real(path, *args)
+
+            def isOpened(self):
+                return self.w.isOpened()
+
+            def write(self, frame):
+                self.w.write(frame)
+
+            def release(self):
+                self.w.release()
+                size = os.path.getsize(path)
+                with open(path, "r+b") as f:
+                    f.truncate(int(size * stand_in.keep))
+
+        return Writer()
+
+
+@pytest.mark.parametrize("keep, why", [(0.5, r"its last frame \(50 of 50\) cannot be read back"),
+                                       (0.0, r"0 bytes after 50 frames")])
+def test_video_writer_refuses_a_file_cut_short(tmp_path, monkeypatch, keep, why):
+    monkeypatch.setattr(cv2, "VideoWriter", _FullDisk(keep))
+    w = io.AtomicVideoWriter(tmp_path / "v.avi", fps=12)
+    for v in range(50):
+        w.write(np.full((48, 64, 3), v * 5, np.uint8))
+    with pytest.raises(OutputError, match=r"^video %s came out incomplete \(%s\): is the disk full\? free space "
+                       r"or choose another --output-dir, and run again$" % (re.escape(str(tmp_path / "v.avi")), why)):
+        w.close()
+    assert list(tmp_path.iterdir()) == []                      # the temporary file is deleted
+    monkeypatch.setattr(cv2, "VideoWriter", _FullDisk(1.0))    # the whole file: accepted
+    w = io.AtomicVideoWriter(tmp_path / "v.avi", fps=12)
+    for v in range(50):
+        w.write(np.full((48, 64, 3), v * 5, np.uint8))
+    assert w.close() == tmp_path / "v.avi" and [p.name for p in tmp_path.iterdir()] == ["v.avi"]
 
 
 def test_sample_image_is_shipped_and_rebuilds_identically():

@@ -117,3 +117,37 @@ def test_ctrl_c_during_the_images_starts_no_video_after_them(nyu_xxs_onnx, tmp_p
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["img%02d.npy" % k for k in range(n)]
     assert out.failure() == ("interrupted after %d of 13 inputs: every file written is complete, the rest was not "
                              "started" % n)
+
+
+def _small_video(path, frames=6):
+    import cv2
+
+    small = cv2.resize(cv2.imread(str(IMG)), (64, 48), interpolation=cv2.INTER_AREA)
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    for k in range(frames):
+        w.write(np.roll(small, k, axis=1))
+    w.release()
+    return path
+
+
+def test_a_video_cut_short_by_a_full_disk_fails_its_item(nyu_xxs_onnx, tmp_path, monkeypatch):
+    import cv2
+
+    from test_runtime_io import _FullDisk
+
+    video = _small_video(tmp_path / "clip.avi")
+    monkeypatch.setattr(cv2, "VideoWriter", _FullDisk(0.5))
+    lines = []
+    req = job.InferRequest(inputs=[str(IMG), str(video)], model=nyu_xxs_onnx, output_dir=tmp_path / "out", threads=1)
+    out = job.run_infer(req, notify=lines.append)
+    why = ("video %s came out incomplete (it cannot be opened again after 6 frames): is the disk full? free "
+           "space or choose another --output-dir, and run again" % (tmp_path / "out" / "clip_color.avi"))
+    assert out.exit_code == 1 and [it.ok for it in out.report.items] == [True, False]
+    assert out.report.items[1].error == why and lines[-1] == "skipped: " + why
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+        "1_image.npy", "1_image_color.png", "1_image_depth.png"]      # no video, no temporary file
+    assert out.report.files == 3
+    alone = job.run_infer(job.InferRequest(inputs=[str(video)], model=nyu_xxs_onnx, output_dir=tmp_path / "o2",
+                                           threads=1))
+    assert alone.exit_code == 2 and alone.failure() == why.replace(str(tmp_path / "out"), str(tmp_path / "o2"))
+    assert not (tmp_path / "o2").exists()

@@ -405,8 +405,8 @@ class InferReport:
 
     @property
     def files(self) -> int:
-        """Files written in all (per-frame files included)."""
-        return sum(it.files for it in self.items if it.ok)
+        """Files written in all (per-frame files included, also those of a video that failed)."""
+        return sum(it.files for it in self.items)
 
     def exit_code(self) -> int:
         """0 all written, 1 some inputs failed (the others written), 2 none written."""
@@ -526,9 +526,20 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
         for w in writers.values():
             w.abort()
         raise
-    outputs = {k: str(w.close()) for k, w in writers.items()}
+    outputs = {}  # type: Dict[str, str]
     if "frames_dir" in plan:
         outputs["frames_dir"] = str(plan["frames_dir"])
+    try:
+        for w in writers.values():
+            w.finish()  # every video checked before any is moved into place
+    except OutputError as exc:  # cut short (a full disk): this item fails, its videos are deleted
+        for w in writers.values():
+            w.abort()
+        report.items.append(ItemResult(source.name, False, outputs if frame_files[0] else {}, error=str(exc),
+                                       size_hw=tuple(source.size_hw), frames=stream.frames, files=frame_files[0]))
+        _merge_stream(report.stream, stream)
+        return report
+    outputs.update((k, str(w.commit())) for k, w in writers.items())
     item = ItemResult(source.name, True, outputs, size_hw=tuple(source.size_hw), frames=stream.frames,
                       files=len(writers) + frame_files[0], timings_ms=stream.mean_ms())
     if opts.pointcloud and opts.frames:

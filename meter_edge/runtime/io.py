@@ -247,12 +247,43 @@ def write_depth_png(path: PathLike, depth_m: np.ndarray) -> Path:
 VIDEO_FOURCC = {".avi": "MJPG", ".mp4": "mp4v", ".mkv": "MJPG", ".mov": "mp4v"}
 
 
+def _video_short(path: Path, frames: int) -> Optional[str]:
+    """Why the video file ``path`` does not hold the ``frames`` frames written to it, or None."""
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        return "it is gone: %s" % (exc.strerror or exc)
+    if size == 0:
+        return "0 bytes after %d frames" % frames
+    quiet_opencv()
+    # FFmpeg where the build has it: OpenCV's fallback MJPEG reader prints on stderr for a cut file.
+    registry = getattr(cv2, "videoio_registry", None)
+    ffmpeg = registry is not None and registry.hasBackend(cv2.CAP_FFMPEG)
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG if ffmpeg else cv2.CAP_ANY)
+    try:
+        if not cap.isOpened():
+            return "it cannot be opened again after %d frames" % frames
+        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        if count > 0 and count != frames:
+            return "it holds %d of the %d frames written" % (count, frames)
+        # The header's count is patched in at release, even when the frames before it were lost.
+        if frames > 1:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, frames - 1)
+        ok, last = cap.read()
+        if not ok or last is None:
+            return "its last frame (%d of %d) cannot be read back" % (frames, frames)
+    finally:
+        cap.release()
+    return None
+
+
 class AtomicVideoWriter:
     """cv2.VideoWriter that writes to a temporary name and renames it at :meth:`close`.
 
-    Frames are RGB uint8 of one size (taken from the first frame). :meth:`abort` (also on an
-    exception inside ``with``) deletes the partial file. Raises OutputError when OpenCV has no
-    encoder for the extension.
+    Frames are RGB uint8 of one size (taken from the first frame). :meth:`close` checks the file
+    before the rename (:meth:`finish`); :meth:`abort` (also on an exception inside ``with``)
+    deletes the partial file. Raises OutputError when OpenCV has no encoder for the extension,
+    or when the file it wrote is cut short.
     """
 
     def __init__(self, path: PathLike, fps: float) -> None:
@@ -281,18 +312,40 @@ class AtomicVideoWriter:
         self._writer.write(cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
         self.frames += 1
 
-    def close(self) -> Path:
-        """Finish the file and move it into place (nothing is written for zero frames)."""
+    def finish(self) -> None:
+        """Release the encoder and check the file it wrote (cv2.VideoWriter reports no write
+        error: on a full disk the video is silently cut short). The file must be non-empty,
+        open again with cv2.VideoCapture, hold as many frames as were written where the
+        container says, and give its last frame back. Otherwise the temporary file is deleted
+        and OutputError names the video (nothing is written for zero frames either)."""
         if self._writer is not None:
             self._writer.release()
             self._writer = None
         if self.frames == 0:
             self.abort()
             raise OutputError("no frame was written to %s" % self.path)
+        why = _video_short(self._tmp, self.frames) if self._tmp is not None else None
+        if why is not None:
+            self.abort()
+            raise OutputError("video %s came out incomplete (%s): is the disk full? free space or choose another "
+                              "--output-dir, and run again" % (self.path, why))
+
+    def commit(self) -> Path:
+        """Move the finished file into place (after :meth:`finish`)."""
         tmp, self._tmp = self._tmp, None
         if tmp is not None:
-            os.replace(str(tmp), str(self.path))
+            try:
+                os.replace(str(tmp), str(self.path))
+            except OSError as exc:
+                tmp.unlink()
+                raise OutputError("cannot write %s (%s): choose another --output-dir"
+                                  % (self.path, exc.strerror or exc)) from None
         return self.path
+
+    def close(self) -> Path:
+        """Finish the file, check it and move it into place (see :meth:`finish`)."""
+        self.finish()
+        return self.commit()
 
     def abort(self) -> None:
         """Drop the partial file."""

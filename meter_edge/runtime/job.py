@@ -251,8 +251,14 @@ def _run(estimator: Any, plan: batch.InputPlan, sources: List[Any], out_dir: Pat
                 return  # Ctrl-C: what was written stays a prefix of the inputs; the rest is not started
             if video.is_camera:
                 say("recording %s: Ctrl-C stops" % video.name)
+            before = len(report.items)
             with bar(video.frame_count, "%s frames" % Path(video.name).name, False) as shown:
                 batch.run_video(estimator, video, stem, out_dir, opts, progress=lambda i: shown.advance(),
                                 report=report)
-            for note in report.items[-1].notes:
+            if len(report.items) == before:  # interrupted before its first frame: not started
+                continue
+            item = report.items[-1]
+            for note in item.notes:
                 say("note: %s: %s" % (video.name, note))
+            if not item.ok and plan.count > 1:  # a single input's error is the closing line
+                say("skipped: %s" % item.error)
