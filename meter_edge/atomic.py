@@ -4,6 +4,7 @@ The one implementation every writer in meter-edge uses (exports, sidecars, engin
 reports, checkpoints). Torch-free and dependency-free, Python 3.8.
 """
 import contextlib
+import errno
 import os
 import tempfile
 from pathlib import Path
@@ -67,13 +68,40 @@ def temp_path_for(path: PathLike) -> Path:
     return Path(tmp)
 
 
+def output_error(path: PathLike, exc: OSError) -> OutputError:
+    """The one line for an OSError while writing ``path``: the file, the OS's reason, what to do."""
+    code = exc.errno
+    if code in (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)):
+        advice = "free space or choose another output folder"
+    elif code in (errno.EISDIR, errno.ENOTEMPTY):
+        advice = "a folder has that name: move it away or choose another output folder"
+    elif code == errno.ENAMETOOLONG:
+        advice = "the name is too long for the filesystem: rename the input or choose a shorter output path"
+    elif code in (errno.EACCES, errno.EPERM, errno.EROFS):
+        advice = "choose a writable output folder"
+    else:
+        advice = "check the output folder, or choose another"
+    return OutputError("cannot write %s (%s): %s" % (path, exc.strerror or exc, advice))
+
+
+@contextlib.contextmanager
+def os_errors_named(path: PathLike) -> Iterator[None]:
+    """Turn an OSError in the block (ENOSPC, EISDIR, ENAMETOOLONG...) into :func:`output_error`."""
+    try:
+        yield
+    except OSError as exc:
+        raise output_error(path, exc) from None
+
+
 @contextlib.contextmanager
 def atomic_path(path: PathLike) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; on success rename it onto ``path``, else delete it."""
+    """Yield a temporary path next to ``path``; on success rename it onto ``path``, else delete it.
+    The rename's OSError (a folder with that name) is an OutputError naming ``path``."""
     tmp = temp_path_for(path)
     try:
         yield tmp
-        os.replace(str(tmp), str(path))
+        with os_errors_named(path):
+            os.replace(str(tmp), str(path))
     except BaseException:
         if tmp.exists():
             tmp.unlink()
@@ -81,8 +109,9 @@ def atomic_path(path: PathLike) -> Iterator[Path]:
 
 
 def write_bytes_atomic(path: PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file and a rename."""
-    with atomic_path(path) as tmp:
+    """Write ``data`` to ``path`` through a temporary file and a rename; OutputError naming
+    ``path`` and the OS's reason when it cannot be written (a full disk...)."""
+    with atomic_path(path) as tmp, os_errors_named(path):
         with open(str(tmp), "wb") as f:
             f.write(data)
             f.flush()

@@ -318,6 +318,40 @@ def test_existing_outputs_need_overwrite(nyu_xxs_onnx, tmp_path):
     assert r.exit_code == 0 and (out / "1_image.ply").is_file()
 
 
+def test_a_folder_in_place_of_an_output_file_is_refused_even_with_overwrite(nyu_xxs_onnx, tmp_path):
+    out = tmp_path / "out"
+    (out / "1_image_depth.png").mkdir(parents=True)
+    for extra in ((), ("--overwrite",)):
+        r = infer(IMG1, "--model", nyu_xxs_onnx, "-o", out, *extra)
+        assert r.exit_code == 2 and r.stderr.strip().splitlines() == [
+            "error: %s is a folder where an output file goes: move it away or choose another --output-dir"
+            % (out / "1_image_depth.png")]
+        assert [p.name for p in out.iterdir()] == ["1_image_depth.png"]
+    video = make_video(tmp_path / "clip.avi", size=(64, 48))
+    (out / "clip_frames").write_bytes(b"")
+    r = infer(video, "--model", nyu_xxs_onnx, "-o", out, "--frames", "--overwrite")
+    assert r.exit_code == 2 and r.stderr.strip().splitlines() == [
+        "error: %s is a file where the per-frame folder goes: move it away or choose another --output-dir"
+        % (out / "clip_frames")]
+
+
+def test_overwrite_removes_the_frames_of_a_longer_run_and_nothing_else(nyu_xxs_onnx, tmp_path):
+    video = make_video(tmp_path / "clip.avi", size=(64, 48))
+    out = tmp_path / "out"
+    assert infer(video, "--model", nyu_xxs_onnx, "-o", out, "--frames").exit_code == 0
+    frames = out / "clip_frames"
+    assert len(list(frames.iterdir())) == 5 * 3
+    mine = ["notes.txt", "1234.npy", "000001.npy.bak", "keep_000002.npy"]
+    for name in mine:
+        (frames / name).write_bytes(b"mine")
+    r = infer(video, "--model", nyu_xxs_onnx, "-o", out, "--frames", "--overwrite", "--max-frames", "2", "--json")
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in frames.iterdir()) == sorted(
+        mine + ["%06d%s" % (k, s) for k in range(2) for s in (".npy", "_depth.png", "_color.png")])
+    assert all((frames / name).read_bytes() == b"mine" for name in mine)
+    assert json.loads(r.stdout)["files"] == 1 + 2 * 3
+
+
 def _drop_root_privileges():
     """A prefix that makes root obey file permissions (no CAP_DAC_*), or None when not possible."""
     if os.geteuid() != 0:

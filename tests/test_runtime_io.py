@@ -217,6 +217,29 @@ def test_video_writer_refuses_a_file_cut_short(tmp_path, monkeypatch, keep, why)
     assert w.close() == tmp_path / "v.avi" and [p.name for p in tmp_path.iterdir()] == ["v.avi"]
 
 
+def test_os_errors_while_writing_are_one_line_naming_the_file(tmp_path, monkeypatch):
+    import errno
+
+    from meter_edge.runtime.pointcloud import Intrinsics, write_pointcloud
+
+    (tmp_path / "d.npy").mkdir()                     # a folder where the file goes: EISDIR at the rename
+    with pytest.raises(OutputError, match=r"^cannot write %s \(Is a directory\): a folder has that name: move it "
+                       r"away or choose another output folder$" % re.escape(str(tmp_path / "d.npy"))):
+        io.write_npy(tmp_path / "d.npy", np.zeros((2, 2), np.float32))
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)           # a stand-in for a full disk
+    depth = np.full((4, 4), 2.0, np.float32)
+    for path, write in ((tmp_path / "a_depth.png", lambda p: io.write_depth_png(p, depth)),
+                        (tmp_path / "a.ply", lambda p: write_pointcloud(p, depth, Intrinsics(5.0, 5.0, 2.0, 2.0, (4, 4))))):
+        with pytest.raises(OutputError, match=r"^cannot write %s \(No space left on device\): free space or choose "
+                           r"another output folder$" % re.escape(str(path))):
+            write(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npy"]   # no temporary file left
+
+
 def test_sample_image_is_shipped_and_rebuilds_identically():
     from meter_edge.data.make_sample import render_room
 

@@ -94,7 +94,8 @@ def register(app: typer.Typer) -> None:
         unit: Optional[Unit] = typer.Option(None, "--unit", help="Card-less model: unit of the raw output."),
         depth_cap: Optional[float] = typer.Option(None, "--depth-cap",
                                                   help="Depth cap in metres (overrides the card)."),
-        overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs (and remove a video's "
+                                       "old frame files from STEM_frames/)."),
         as_json: bool = typer.Option(False, "--json", help="Machine-readable report on stdout."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     ) -> None:

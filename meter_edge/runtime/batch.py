@@ -12,6 +12,7 @@ Torch-free, Python 3.8.
 """
 import glob
 import os
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,7 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Set,
 
 import numpy as np
 
+from ..atomic import os_errors_named
 from ..errors import InputError, OutputError, UsageError
 from .colormap import RANGE_MODES, colorize_for, side_by_side
 from .io import (AtomicVideoWriter, IMAGE_EXTENSIONS, check_output_dir, check_writable_dir, is_image_path,
@@ -240,10 +242,22 @@ def _unique_stems(names: Sequence[str]) -> List[str]:
     return stems
 
 
-def _refuse_existing(paths: Sequence[Path], overwrite: bool) -> None:
+def _refuse_existing(paths: Sequence[Path], overwrite: bool, frames_dir: Optional[Path] = None) -> None:
+    """Refuse output files that exist (unless ``overwrite``) and, even with ``overwrite``, an
+    output file's name taken by a folder or the frames folder's by a file (no rename can
+    replace them). ``frames_dir`` is refused as existing when it holds anything."""
+    for p in paths:
+        if p.is_dir():
+            raise OutputError("%s is a folder where an output file goes: move it away or choose another --output-dir"
+                              % p)
+    if frames_dir is not None and frames_dir.exists() and not frames_dir.is_dir():
+        raise OutputError("%s is a file where the per-frame folder goes: move it away or choose another --output-dir"
+                          % frames_dir)
     if overwrite:
         return
     existing = [p for p in paths if p.exists()]
+    if frames_dir is not None and frames_dir.is_dir() and any(frames_dir.iterdir()):
+        existing.append(frames_dir)
     if existing:
         more = " (and %d more outputs)" % (len(existing) - 1) if len(existing) > 1 else ""
         raise OutputError("%s exists%s: pass --overwrite to replace, or choose another --output-dir"
@@ -265,12 +279,30 @@ def plan_video_outputs(stem: str, out_dir: Path, opts: OutputOptions) -> Dict[st
         plan["side_by_side_video"] = out_dir / ("%s_side.avi" % stem)
     if opts.frames:
         plan["frames_dir"] = out_dir / ("%s_frames" % stem)
-    paths = [p for k, p in plan.items() if k != "frames_dir"]
-    frames_dir = plan.get("frames_dir")
-    if frames_dir is not None and frames_dir.is_dir() and any(frames_dir.iterdir()):
-        paths.append(frames_dir)
-    _refuse_existing(paths, opts.overwrite)
+    _refuse_existing([p for k, p in plan.items() if k != "frames_dir"], opts.overwrite, plan.get("frames_dir"))
     return plan
+
+
+FRAME_STEM = "%06d"  # a video's frame k writes STEM_frames/000042.npy, 000042_depth.png, ...
+
+
+def _is_frame_file(name: str) -> bool:
+    """True for a name meter-edge gives a frame's output (:data:`FRAME_STEM` + an output suffix)."""
+    suffixes = output_names("", OutputOptions(side_by_side=True, pointcloud=True)).values()
+    return re.fullmatch(r"[0-9]{6,}(?:%s)" % "|".join(re.escape(x) for x in suffixes), name) is not None
+
+
+def remove_frame_files(frames_dir: Path) -> int:
+    """Delete the files of meter-edge's frame naming in ``frames_dir`` (a previous, longer run's
+    frames would stay beside the new ones); any other file is kept. Returns how many."""
+    removed = 0
+    for name in sorted(os.listdir(str(frames_dir))):
+        p = frames_dir / name
+        if _is_frame_file(name) and p.is_file() and not p.is_symlink():
+            with os_errors_named(p):
+                p.unlink()
+            removed += 1
+    return removed
 
 
 def new_output_dir(base: Optional[PathLike] = None) -> Path:
@@ -499,6 +531,8 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
     frame_opts = None
     if opts.frames:
         check_writable_dir(plan["frames_dir"])
+        if opts.overwrite:
+            remove_frame_files(plan["frames_dir"])
         frame_opts = opts
     writers = {k: AtomicVideoWriter(plan[k], source.fps) for k in ("color_video", "side_by_side_video") if k in plan}
     ranges = []  # type: List[Tuple[float, float]]
@@ -510,7 +544,7 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
         if "side_by_side_video" in writers:
             writers["side_by_side_video"].write(side_by_side(image, color))
         if frame_opts is not None:
-            names = output_names("%06d" % i, frame_opts)
+            names = output_names(FRAME_STEM % i, frame_opts)
             written = write_depth_outputs({k: plan["frames_dir"] / v for k, v in names.items()}, image, depth,
                                           estimator.card, frame_opts)
             frame_files[0] += len(written)

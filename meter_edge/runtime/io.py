@@ -17,8 +17,8 @@ from typing import Iterator, List, Optional, Tuple, Union
 
 import numpy as np
 
-from ..atomic import (FILE_MODE, atomic_path, probe_writable, temp_path_for,  # noqa: F401 (FILE_MODE re-exported)
-                      write_bytes_atomic)
+from ..atomic import (FILE_MODE, atomic_path, os_errors_named, output_error, probe_writable,  # noqa: F401
+                      temp_path_for, write_bytes_atomic)
 from ..errors import InputError, OutputError
 from .preprocess import cv2
 
@@ -203,7 +203,7 @@ def check_writable_dir(folder: PathLike, create: bool = True) -> Path:
 
 def write_npy(path: PathLike, array: np.ndarray) -> Path:
     """Save ``array`` as .npy atomically (np.save on an open file keeps the exact name)."""
-    with atomic_path(path) as tmp:
+    with atomic_path(path) as tmp, os_errors_named(path):
         with open(str(tmp), "wb") as f:
             np.save(f, np.asarray(array), allow_pickle=False)
     return Path(path)
@@ -338,8 +338,7 @@ class AtomicVideoWriter:
                 os.replace(str(tmp), str(self.path))
             except OSError as exc:
                 tmp.unlink()
-                raise OutputError("cannot write %s (%s): choose another --output-dir"
-                                  % (self.path, exc.strerror or exc)) from None
+                raise output_error(self.path, exc) from None
         return self.path
 
     def close(self) -> Path:

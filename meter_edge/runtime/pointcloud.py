@@ -12,7 +12,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from ..atomic import atomic_path
+from ..atomic import atomic_path, os_errors_named
 from ..cards import DATASETS, ModelCard
 from ..errors import UsageError, shown
 
@@ -245,7 +245,7 @@ def write_pointcloud(path: Union[str, Path], depth_m: np.ndarray, cam: Intrinsic
     for r0 in range(0, d.shape[0], rows):  # the header comes first and needs the count
         b = d[r0:r0 + rows].astype(np.float32, copy=False)
         n += int(np.count_nonzero(np.isfinite(b) & (b > 0)))
-    with atomic_path(path) as tmp:
+    with atomic_path(path) as tmp, os_errors_named(path):
         with open(str(tmp), "wb") as f:
             f.write(ply_header(n, img is not None, [cam.ply_comment()]))
             for r0 in range(0, d.shape[0], rows):
