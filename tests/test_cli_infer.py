@@ -304,6 +304,10 @@ def test_bad_input_through_a_real_process(nyu_xxs_onnx, tmp_path):
                                                                   "re-save the image")
     r = cli("--camera", "99", "--model", nyu_xxs_onnx, "-o", tmp_path / "out")
     assert r.returncode == 2 and "cannot open camera 99" in one_error_line(r.stderr)
+    r = cli("--camera", "-1", "--model", nyu_xxs_onnx, "-o", tmp_path / "out")  # OpenCV crashed on -1
+    assert r.returncode == 2 and r.stderr.splitlines() == [
+        "error: --camera takes a device index, 0 or more (0 for /dev/video0; ls /dev/video* lists them), got -1"]
+    assert not (tmp_path / "out").exists()
 
 
 def test_existing_outputs_need_overwrite(nyu_xxs_onnx, tmp_path):

@@ -63,7 +63,7 @@ def register(app: typer.Typer) -> None:
                                                          "--model: its preprocessing defaults."),
         output_dir: Optional[Path] = typer.Option(None, "--output-dir", "-o",
                                                   help="Output folder (created; default: a new depth-TIME/ here)."),
-        camera: Optional[int] = typer.Option(None, "--camera", help="Camera device index, e.g. 0 for /dev/video0."),
+        camera: Optional[int] = typer.Option(None, "--camera", help="Camera device index (0 or more), e.g. 0 for /dev/video0."),
         sample: bool = typer.Option(False, "--sample", help="Add the bundled sample image to the inputs."),
         max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1,
                                                  help="Stop a video/camera after N frames."),

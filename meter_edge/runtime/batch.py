@@ -28,7 +28,7 @@ from .io import (AtomicVideoWriter, IMAGE_EXTENSIONS, check_output_dir, check_wr
 from .pointcloud import (Intrinsics, check_camera_for, check_intrinsics, pointcloud_camera, resolve_intrinsics,
                          write_pointcloud)
 from .postprocess import UPSAMPLING
-from .stream import SourceItem, StreamReport, VideoSource, run_stream
+from .stream import SourceItem, StreamReport, VideoSource, check_camera_index, run_stream
 
 PathLike = Union[str, Path]
 GLOB_CHARS = "*?["
@@ -86,6 +86,8 @@ def collect_inputs(inputs: Sequence[PathLike], camera: Optional[int] = None) -> 
     folder without images; UsageError for no input at all or a camera mixed with files.
     """
     plan = InputPlan(camera=camera)
+    if camera is not None:
+        check_camera_index(camera)
     if camera is not None and inputs:
         raise UsageError("--camera runs alone: drop the file arguments or the --camera option")
     if camera is None and not inputs:

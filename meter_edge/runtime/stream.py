@@ -19,7 +19,7 @@ from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tupl
 
 import numpy as np
 
-from ..errors import InputError, MeterEdgeError
+from ..errors import InputError, MeterEdgeError, UsageError
 from .io import quiet_opencv
 from .preprocess import cv2
 
@@ -71,6 +71,14 @@ class StreamReport:
                 "mean_ms": {k: round(v, 3) for k, v in self.mean_ms().items()}}
 
 
+def check_camera_index(index: int) -> int:
+    """Refuse a negative camera index (cv2.VideoCapture(-1) crashes OpenCV): UsageError."""
+    if index < 0:
+        raise UsageError("--camera takes a device index, 0 or more (0 for /dev/video0; ls /dev/video* lists them), "
+                         "got %d" % index)
+    return index
+
+
 class VideoSource:
     """Frames (RGB uint8) of a video file or a camera via cv2.VideoCapture.
 
@@ -81,6 +89,8 @@ class VideoSource:
     def __init__(self, source: Union[str, Path, int], max_frames: Optional[int] = None) -> None:
         quiet_opencv()
         self.is_camera = isinstance(source, int)
+        if self.is_camera:
+            check_camera_index(source)
         self.name = "camera %d" % source if self.is_camera else str(source)
         if not self.is_camera:
             p = Path(source)
