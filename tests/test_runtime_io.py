@@ -240,6 +240,32 @@ def test_os_errors_while_writing_are_one_line_naming_the_file(tmp_path, monkeypa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npy"]   # no temporary file left
 
 
+def _with_thumbnail(jpeg: bytes, thumb: bytes) -> bytes:
+    """``jpeg`` with an APP1 segment holding a whole small JPEG (as an EXIF thumbnail does)."""
+    body = b"Exif\x00\x00" + thumb
+    return jpeg[:2] + b"\xff\xe1" + (len(body) + 2).to_bytes(2, "big") + body + jpeg[2:]
+
+
+@pytest.mark.parametrize("progressive", [0, 1])
+def test_a_jpeg_with_a_long_trailer_is_read_and_a_cut_one_refused(tmp_path, progressive):
+    rgb = io.read_image(ICL_JPG)
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_PROGRESSIVE, progressive])
+    jpeg = buf.tobytes()
+    thumb = cv2.imencode(".jpg", cv2.resize(rgb, (64, 48)))[1].tobytes()
+    expected = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    # A motion photo: the image, then an MP4 (here 200 KB that even hold FF D9 pairs) after its EOI.
+    trailer = b"\x00\x00\x00\x18ftypmp42" + np.random.default_rng(0).integers(0, 256, 200000, np.uint8).tobytes()
+    (tmp_path / "motion.jpg").write_bytes(_with_thumbnail(jpeg, thumb) + trailer)
+    np.testing.assert_array_equal(io.read_image(tmp_path / "motion.jpg"), expected)
+    # Really cut: within the scan data, and with an EXIF thumbnail whose own EOI comes first.
+    for name, data in (("cut.jpg", jpeg[: len(jpeg) * 2 // 3]),
+                       ("cut_thumb.jpg", _with_thumbnail(jpeg, thumb)[: len(jpeg) * 2 // 3])):
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(InputError, match=r"%s is truncated \(a JPEG without its end-of-image marker\): re-copy "
+                           r"or re-save the image$" % re.escape(str(tmp_path / name))):
+            io.read_image(tmp_path / name)
+
+
 def test_sample_image_is_shipped_and_rebuilds_identically():
     from meter_edge.data.make_sample import render_room
 

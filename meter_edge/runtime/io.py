@@ -72,10 +72,54 @@ def _truncation(data: bytes) -> Optional[str]:
         if data[-12:-8] != b"\x00\x00\x00\x00" or data[-8:-4] != b"IEND":
             return "a PNG without its IEND end chunk"
     elif data[:2] == b"\xff\xd8":
-        # EOI (FF D9) ends a JPEG; some cameras append a few bytes of padding after it.
-        if b"\xff\xd9" not in data[-1024:]:
+        # EOI (FF D9) ends a JPEG. Phones append a whole MP4 after it (motion photos) and cameras
+        # padding, so it is looked for where the image's own markers lead, not at the file's end.
+        ended = _jpeg_reaches_eoi(data)
+        if ended is None:  # markers not as expected: the old rule, EOI near the end
+            ended = b"\xff\xd9" in data[-1024:]
+        if not ended:
             return "a JPEG without its end-of-image marker"
     return None
+
+
+def _jpeg_reaches_eoi(data: bytes) -> Optional[bool]:
+    """Walk a JPEG's markers from SOI: True when they lead to EOI after a scan's data, False when
+    the file ends first (cut short), None when the bytes are not laid out as markers. The
+    segments are skipped by their lengths, so an EXIF thumbnail's own SOS/EOI do not count."""
+    n, i, scanned = len(data), 2, False
+    while i + 1 < n:
+        if data[i] != 0xFF:
+            return None
+        m = data[i + 1]
+        if m == 0xFF:  # fill byte before a marker
+            i += 1
+            continue
+        if m == 0xD9:
+            return scanned
+        if m == 0x01 or 0xD0 <= m <= 0xD7:  # markers without a length
+            i += 2
+            continue
+        if i + 4 > n:
+            return False
+        length = (data[i + 2] << 8) | data[i + 3]
+        if length < 2:
+            return None
+        i += 2 + length
+        if m == 0xDA:  # a scan: entropy-coded bytes up to the next marker (FF 00 and RSTn are data)
+            scanned = True
+            while True:
+                j = data.find(b"\xff", i)
+                if j < 0 or j + 1 >= n:
+                    return False
+                nxt = data[j + 1]
+                if nxt == 0xFF:
+                    i = j + 1
+                elif nxt == 0x00 or 0xD0 <= nxt <= 0xD7:
+                    i = j + 2
+                else:
+                    i = j
+                    break
+    return False
 
 
 def read_image(path: PathLike, notes: Optional[List[str]] = None) -> np.ndarray:
