@@ -151,3 +151,29 @@ def test_a_video_cut_short_by_a_full_disk_fails_its_item(nyu_xxs_onnx, tmp_path,
                                            threads=1))
     assert alone.exit_code == 2 and alone.failure() == why.replace(str(tmp_path / "out"), str(tmp_path / "o2"))
     assert not (tmp_path / "o2").exists()
+
+
+def test_ctrl_c_during_a_videos_first_frame_is_the_interrupted_path(nyu_xxs_onnx, tmp_path, monkeypatch):
+    import signal
+    import threading
+
+    from meter_edge.runtime.estimator import DepthEstimator
+
+    video = _small_video(tmp_path / "clip.avi")
+    real, calls, main = DepthEstimator.infer_raw, [0], threading.main_thread().ident
+
+    def infer_raw(self, x):
+        calls[0] += 1
+        if calls[0] == 2:  # the video's first frame (the image was the first call)
+            signal.pthread_kill(main, signal.SIGINT)
+        return real(self, x)
+
+    monkeypatch.setattr(DepthEstimator, "infer_raw", infer_raw)
+    req = job.InferRequest(inputs=[str(IMG), str(video)], model=nyu_xxs_onnx, output_dir=tmp_path / "out",
+                           options=batch.OutputOptions(frames=True), threads=1)
+    out = job.run_infer(req)
+    assert out.exit_code == 130 and [it.input for it in out.report.items] == [str(IMG)]
+    assert out.failure() == "interrupted after 1 of 2 inputs: every file written is complete, the rest was not started"
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+        "1_image.npy", "1_image_color.png", "1_image_depth.png"]    # no video, no empty frames folder
+    assert out.report.files == 3 and out.report.stream.frames == 1

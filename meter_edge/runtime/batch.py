@@ -521,8 +521,9 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
               report: Optional[InferReport] = None) -> InferReport:
     """Depth for every frame of ``source`` (video file or camera) -> ``<stem>_color.avi`` (and
     ``<stem>_side.avi`` with side-by-side; per-frame files in ``<stem>_frames/`` with
-    ``opts.frames``). Ctrl-C ends a camera run and keeps what was recorded; an error deletes
-    the partial videos. Raises OutputError for existing outputs before any work. Point clouds
+    ``opts.frames``). Ctrl-C ends a camera run and keeps what was recorded (before the first
+    frame: no item is added, nothing is written); an error deletes the partial videos, and a
+    video cut short on disk fails its item. Raises OutputError for existing outputs before any work. Point clouds
     are per frame: without ``opts.frames`` none is written and the item's notes say so.
     """
     if opts.pointcloud and opts.frames:
@@ -531,6 +532,7 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
     check_writable_dir(out_dir)
     report = report if report is not None else InferReport(str(out_dir))
     frame_opts = None
+    made_frames_dir = opts.frames and not plan["frames_dir"].exists()
     if opts.frames:
         check_writable_dir(plan["frames_dir"])
         if opts.overwrite:
@@ -562,6 +564,13 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
         for w in writers.values():
             w.abort()
         raise
+    if stream.interrupted and stream.frames == 0:  # Ctrl-C before its first frame: not started
+        for w in writers.values():
+            w.abort()
+        if made_frames_dir and not any(plan["frames_dir"].iterdir()):
+            plan["frames_dir"].rmdir()
+        _merge_stream(report.stream, stream)
+        return report
     outputs = {}  # type: Dict[str, str]
     if "frames_dir" in plan:
         outputs["frames_dir"] = str(plan["frames_dir"])
