@@ -53,16 +53,43 @@ def probe_writable(folder: PathLike) -> Optional[str]:
     return None
 
 
+DEFAULT_NAME_MAX = 255  # bytes; most Linux filesystems
+
+
+def name_max(folder: PathLike) -> int:
+    """The longest file name (in bytes) the filesystem of ``folder`` (or of its nearest existing
+    parent) takes: os.pathconf's PC_NAME_MAX, else :data:`DEFAULT_NAME_MAX`."""
+    d = Path(folder)
+    while not d.exists() and d != d.parent:
+        d = d.parent
+    try:
+        return int(os.pathconf(str(d), "PC_NAME_MAX"))
+    except (OSError, ValueError, AttributeError):
+        return DEFAULT_NAME_MAX
+
+
+# mkstemp puts 8 random characters between prefix and suffix; a temporary name is at most this
+# many bytes longer than the final one (or TEMP_NAME_MIN long), and never over the folder's limit.
+TEMP_NAME_EXTRA = 3
+TEMP_NAME_MIN = 32
+
+
 def temp_path_for(path: PathLike) -> Path:
     """A new empty temporary file next to ``path`` that keeps its extension
-    (``.name.XXXX.part.png``: encoders such as cv2.imwrite and np.savez choose the format from
-    it). Raises OutputError when the folder cannot be written."""
+    (``.name.XXXXXXXX.part.png``: encoders such as cv2.imwrite and np.savez choose the format
+    from it). The name's stem is shortened so that the temporary name is at most
+    :data:`TEMP_NAME_EXTRA` bytes longer than ``path``'s name (a name that fits the folder, its
+    temporary one fits too). Raises OutputError when the folder cannot be written."""
     p = Path(path)
+    suffix = ".part%s" % p.suffix
+    limit = min(max(len(os.fsencode(p.name)) + TEMP_NAME_EXTRA, TEMP_NAME_MIN), name_max(p.parent))
+    stem = p.stem
+    while stem and len(os.fsencode(".%s.%s%s" % (stem, "X" * 8, suffix))) > limit:
+        stem = stem[:-1]
     try:
-        fd, tmp = tempfile.mkstemp(prefix=".%s." % p.stem, suffix=".part%s" % p.suffix, dir=str(p.parent))
+        fd, tmp = tempfile.mkstemp(prefix=".%s." % stem, suffix=suffix, dir=str(p.parent))
     except OSError as exc:
-        raise OutputError("cannot write in %s (%s): choose another output folder"
-                          % (p.parent, exc.strerror or exc)) from None
+        raise output_error(p, exc) from None
     os.close(fd)
     os.chmod(tmp, FILE_MODE)
     return Path(tmp)

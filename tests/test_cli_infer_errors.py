@@ -305,3 +305,19 @@ def test_a_video_in_an_input_folder_is_noted_not_silently_skipped(nyu_xxs_onnx, 
     assert ("note: %s: 1 video not read (a folder gives its images; name a video to run it, e.g. %s)"
             % (photos, photos / "clip.avi")) in r.stderr
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.npy", "a_color.png", "a_depth.png"]
+
+
+def test_long_input_names_are_written_or_refused_by_the_filesystems_limit(nyu_xxs_onnx, tmp_path):
+    out = tmp_path / "out"
+    near = tmp_path / ("x" * 235 + ".png")           # outputs of 245 bytes: fit in 255, their temporary files too
+    shutil.copy(IMG1, near)
+    r = infer(near, "--model", nyu_xxs_onnx, "-o", out)
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in out.iterdir()) == ["x" * 235 + s for s in (".npy", "_color.png", "_depth.png")]
+    for stem, nbytes in (("x" * 248, 258), ("ü" * 123, 256)):   # 2 bytes a character
+        long = tmp_path / (stem + ".png")
+        shutil.copy(IMG1, long)
+        refused(infer(long, "--model", nyu_xxs_onnx, "-o", tmp_path / "o2"),
+                "%s: its output %s...%s would have a %d-byte name, over the 255 a file name can have in %s: rename "
+                "the input to a shorter name" % (long, stem[:12], (stem + "_depth.png")[-12:], nbytes, tmp_path / "o2"),
+                out=tmp_path / "o2")

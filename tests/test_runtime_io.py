@@ -89,7 +89,8 @@ def test_writers_leave_no_partial_file(tmp_path):
         io.write_npy(target, np.array([object()], dtype=object))  # pickling refused mid-write
     np.testing.assert_array_equal(np.load(target), np.zeros(3))  # the old file is intact
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.npy"]
-    with pytest.raises(OutputError, match="cannot write in"):
+    with pytest.raises(OutputError, match=r"^cannot write %s \(No such file or directory\): check the output folder"
+                       % re.escape(str(tmp_path / "no" / "such" / "x.npy"))):
         io.write_npy(tmp_path / "no" / "such" / "x.npy", np.zeros(1))
     assert (target.stat().st_mode & 0o777) == io.FILE_MODE  # not mkstemp's 0600
 
@@ -264,6 +265,19 @@ def test_a_jpeg_with_a_long_trailer_is_read_and_a_cut_one_refused(tmp_path, prog
         with pytest.raises(InputError, match=r"%s is truncated \(a JPEG without its end-of-image marker\): re-copy "
                            r"or re-save the image$" % re.escape(str(tmp_path / name))):
             io.read_image(tmp_path / name)
+
+
+def test_temporary_names_are_never_much_longer_than_the_name(tmp_path):
+    from meter_edge.atomic import temp_path_for
+
+    for name in ("a.npy", "1_image_depth.png", "y" * 200 + "_color.png", "x" * 251 + ".npy", "ü" * 122 + ".png"):
+        tmp = temp_path_for(tmp_path / name)
+        n, t = len(os.fsencode(name)), len(os.fsencode(tmp.name))
+        assert t <= max(n + 3, 32) and t <= 255, (name, tmp.name)
+        assert tmp.name.startswith(".") and tmp.name.endswith(".part" + Path(name).suffix)
+        tmp.unlink()
+    tmp = temp_path_for(tmp_path / "1_image_depth.png")   # a short name keeps its whole stem
+    assert tmp.name.startswith(".1_image_depth.") and len(tmp.name) == len(".1_image_depth.") + 8 + len(".part.png")
 
 
 def test_sample_image_is_shipped_and_rebuilds_identically():

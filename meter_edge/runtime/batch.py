@@ -20,7 +20,7 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Set,
 
 import numpy as np
 
-from ..atomic import os_errors_named
+from ..atomic import name_max, os_errors_named
 from ..errors import InputError, OutputError, UsageError
 from .colormap import RANGE_MODES, colorize_for, side_by_side
 from .io import (AtomicVideoWriter, IMAGE_EXTENSIONS, check_output_dir, check_writable_dir, is_image_path,
@@ -207,8 +207,8 @@ def plan_outputs(plan: InputPlan, out_dir: Path, opts: OutputOptions) -> None:
     """Refuse, before any work, outputs of the whole run that exist (unless ``opts.overwrite``):
     every image's files and every stream's videos and frame folder. OutputError."""
     plan_image_outputs(plan.images, out_dir, opts)
-    for _, stem in plan.stream_sources():
-        plan_video_outputs(stem, out_dir, opts)
+    for source, stem in plan.stream_sources():
+        plan_video_outputs(stem, out_dir, opts, source)
 
 
 def output_names(stem: str, opts: OutputOptions) -> Dict[str, str]:
@@ -266,21 +266,38 @@ def _refuse_existing(paths: Sequence[Path], overwrite: bool, frames_dir: Optiona
                           % (existing[0], more))
 
 
+def _refuse_long_names(source: Any, paths: Sequence[Path], out_dir: Path) -> None:
+    """Refuse an input whose output names are longer than the output folder's filesystem takes
+    (before anything looks at them: a stat of such a name fails). OutputError naming the input."""
+    limit = name_max(out_dir)
+    for p in paths:
+        n = len(os.fsencode(p.name))
+        if n > limit:
+            raise OutputError("%s: its output %s...%s would have a %d-byte name, over the %d a file name can have in "
+                              "%s: rename the input to a shorter name" % (source, p.name[:12], p.name[-12:], n, limit,
+                                                                        out_dir))
+
+
 def plan_image_outputs(images: Sequence[Path], out_dir: Path, opts: OutputOptions) -> List[Dict[str, Path]]:
-    """Output paths per image (same order); OutputError if any exists and not ``opts.overwrite``."""
+    """Output paths per image (same order); OutputError if any exists and not ``opts.overwrite``,
+    or if a name is too long for the folder's filesystem."""
     stems = _unique_stems([p.stem for p in images])
     plans = [{k: out_dir / v for k, v in output_names(stem, opts).items()} for stem in stems]
+    for image, plan in zip(images, plans):
+        _refuse_long_names(image, list(plan.values()), out_dir)
     _refuse_existing([p for plan in plans for p in plan.values()], opts.overwrite)
     return plans
 
 
-def plan_video_outputs(stem: str, out_dir: Path, opts: OutputOptions) -> Dict[str, Path]:
-    """The output video(s) and, with ``opts.frames``, the per-frame folder of a video or camera."""
+def plan_video_outputs(stem: str, out_dir: Path, opts: OutputOptions, source: Any = None) -> Dict[str, Path]:
+    """The output video(s) and, with ``opts.frames``, the per-frame folder of a video or camera
+    (``source``, named in errors: the video's path; default ``stem``)."""
     plan = {"color_video": out_dir / ("%s_color.avi" % stem)}
     if opts.side_by_side:
         plan["side_by_side_video"] = out_dir / ("%s_side.avi" % stem)
     if opts.frames:
         plan["frames_dir"] = out_dir / ("%s_frames" % stem)
+    _refuse_long_names(source if source is not None else stem, list(plan.values()), out_dir)
     _refuse_existing([p for k, p in plan.items() if k != "frames_dir"], opts.overwrite, plan.get("frames_dir"))
     return plan
 
@@ -528,7 +545,7 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
     """
     if opts.pointcloud and opts.frames:
         check_camera_for(estimator.card, opts.fx)
-    plan = plan_video_outputs(stem, out_dir, opts)
+    plan = plan_video_outputs(stem, out_dir, opts, source.name)
     check_writable_dir(out_dir)
     report = report if report is not None else InferReport(str(out_dir))
     frame_opts = None
