@@ -321,3 +321,20 @@ def test_long_input_names_are_written_or_refused_by_the_filesystems_limit(nyu_xx
                 "%s: its output %s...%s would have a %d-byte name, over the 255 a file name can have in %s: rename "
                 "the input to a shorter name" % (long, stem[:12], (stem + "_depth.png")[-12:], nbytes, tmp_path / "o2"),
                 out=tmp_path / "o2")
+
+
+def test_a_video_that_cannot_be_opened_among_other_inputs_is_a_failed_item(nyu_xxs_onnx, tmp_path):
+    junk = tmp_path / "junk.avi"
+    junk.write_bytes(b"RIFF but not really a video" * 10)
+    video = make_video(tmp_path / "clip.avi", n=2)
+    out = tmp_path / "out"
+    r = infer(IMG1, junk, video, "--model", nyu_xxs_onnx, "-o", out, "--json")
+    assert r.exit_code == 1, r.output
+    d = json.loads(r.stdout)
+    assert [(it["input"], it["ok"]) for it in d["items"]] == [(str(IMG1), True), (str(junk), False), (str(video), True)]
+    assert d["items"][1]["error"] == "cannot open %s: not a video OpenCV can decode" % junk
+    assert sorted(p.name for p in out.iterdir()) == ["1_image.npy", "1_image_color.png", "1_image_depth.png",
+                                                      "clip_color.avi"]
+    r = infer(IMG1, junk, "--model", nyu_xxs_onnx, "-o", tmp_path / "o2")
+    assert r.exit_code == 1 and "skipped: cannot open %s: not a video OpenCV can decode" % junk in r.stderr
+    refused(infer(junk, "--model", nyu_xxs_onnx, "-o", tmp_path / "o3"), "cannot open %s" % junk, out=tmp_path / "o3")

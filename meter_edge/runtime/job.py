@@ -4,8 +4,9 @@ progress bars it is handed and prints the outcome; a Python user gets the same b
 
 - everything that can be refused is refused before any output (the arguments, then the
   inputs and the outputs, then the model), so an error is the only thing a failed run leaves;
-- every video is opened before the model loads (a corrupt one is refused first), the camera
-  after it (its frames are fresh), and all of them are closed whatever happens;
+- every video is opened before the model loads (a corrupt one is refused first when it is the
+  only input, and is a failed item among others), the camera after it (its frames are fresh),
+  and all of them are closed whatever happens;
 - a new output folder that received nothing is removed again;
 - the exit code: 0 all written, 1 some inputs failed, 2 none written, 130 interrupted (Ctrl-C or
   SIGTERM; not for a camera, which is how a camera run ends).
@@ -132,15 +133,36 @@ def check_request(req: InferRequest) -> Tuple[batch.InputPlan, Optional[List[str
     return plan, providers
 
 
+class UnopenedVideo:
+    """A video of a run with other inputs that could not be opened: a failed item, in order."""
+
+    is_camera = False
+    frame_count = None
+
+    def __init__(self, name: str, error: str) -> None:
+        self.name, self.error = name, error
+
+    def close(self) -> None:
+        pass
+
+
 def open_videos(plan: batch.InputPlan, max_frames: Optional[int]) -> List[Any]:
-    """Every video of ``plan`` opened (a corrupt one is refused before any work), with its stem."""
+    """Every video of ``plan`` opened, with its stem. One that cannot be opened is refused before
+    any work when it is the only input (InputError), else it is an :class:`UnopenedVideo`
+    (reported and skipped like an unreadable image)."""
+    from ..errors import InputError
     from .stream import VideoSource
 
     opened = []  # type: List[Any]
     try:
         for src, stem in plan.stream_sources():
             if not isinstance(src, int):  # the camera opens after the model is loaded
-                opened.append((VideoSource(src, max_frames=max_frames), stem))
+                try:
+                    opened.append((VideoSource(src, max_frames=max_frames), stem))
+                except InputError as exc:
+                    if plan.count == 1:
+                        raise
+                    opened.append((UnopenedVideo(str(src), str(exc)), stem))
     except BaseException:
         for video, _ in opened:
             video.close()
@@ -249,6 +271,10 @@ def _run(estimator: Any, plan: batch.InputPlan, sources: List[Any], out_dir: Pat
         for video, stem in sources:
             if report.stream.interrupted:
                 return  # Ctrl-C: what was written stays a prefix of the inputs; the rest is not started
+            if isinstance(video, UnopenedVideo):
+                report.items.append(batch.ItemResult(video.name, False, error=video.error))
+                say("skipped: %s" % video.error)
+                continue
             if video.is_camera:
                 say("recording %s: Ctrl-C stops" % video.name)
             before = len(report.items)
