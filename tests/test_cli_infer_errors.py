@@ -302,9 +302,17 @@ def test_a_video_in_an_input_folder_is_noted_not_silently_skipped(nyu_xxs_onnx, 
     make_video(photos / "clip.avi")
     r = infer(photos, "--model", nyu_xxs_onnx, "-o", tmp_path / "out")
     assert r.exit_code == 0, r.output
-    assert ("note: %s: 1 video not read (a folder gives its images; name a video to run it, e.g. %s)"
-            % (photos, photos / "clip.avi")) in r.stderr
+    note = ("%s: 1 video not read (a folder gives its images; name a video to run it, e.g. %s)"
+            % (photos, photos / "clip.avi"))
+    assert "note: " + note in r.stderr
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.npy", "a_color.png", "a_depth.png"]
+    r = infer(photos, "--model", nyu_xxs_onnx, "-o", tmp_path / "o2", "--json")
+    assert r.exit_code == 0 and json.loads(r.stdout)["notes"] == [note]     # in the report too
+    (photos / "a.png").unlink()
+    make_video(photos / "clip2.avi")
+    refused(infer(photos, "--model", nyu_xxs_onnx, "-o", tmp_path / "o3"),
+            "folder %s holds 2 videos and no images: a folder gives its images; pass the videos as files, e.g. %s"
+            % (photos, photos / "clip.avi"), out=tmp_path / "o3")
 
 
 def test_long_input_names_are_written_or_refused_by_the_filesystems_limit(nyu_xxs_onnx, tmp_path):

@@ -76,12 +76,13 @@ class InferOutcome:
     count: int          # inputs planned
     exit_code: int      # 0, 1, 2 or 130 (see the module's docstring)
     interrupted: bool   # stopped by Ctrl-C / SIGTERM (not a camera run's normal end)
+    notes: List[str] = field(default_factory=list)  # the run's notes (e.g. videos in a folder, not read)
 
     def to_dict(self) -> Dict[str, Any]:
         d = self.report.to_dict()
         note = getattr(self.estimator.runner, "provider_note", None)
         d.update({"model": self.estimator.card.summary(self.estimator.model_path), "providers": self.estimator.providers,
-                  "notes": [note] if note else [], "card": self.estimator.card.to_dict(),
+                  "notes": ([note] if note else []) + list(self.notes), "card": self.estimator.card.to_dict(),
                   "exit_code": self.exit_code})
         return d
 
@@ -247,7 +248,8 @@ def run_infer(req: InferRequest, notify: Optional[Notify] = None, bar: BarFactor
         for video, _ in sources:
             video.close()
     interrupted = report.stream.interrupted and plan.camera is None  # Ctrl-C is how a camera run ends
-    return InferOutcome(report, estimator, plan.count, 130 if interrupted else report.exit_code(), interrupted)
+    return InferOutcome(report, estimator, plan.count, 130 if interrupted else report.exit_code(), interrupted,
+                        list(plan.notes))
 
 
 def _run(estimator: Any, plan: batch.InputPlan, sources: List[Any], out_dir: Path, opts: batch.OutputOptions,
