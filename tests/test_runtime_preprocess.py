@@ -30,3 +30,29 @@ def test_preprocess_shapes_and_layout():
     assert np.abs(x.mean(axis=(2, 3))).max() < 1e-3 and np.abs(x.std(axis=(2, 3)) - 1).max() < 1e-3
     k = preprocess(img, official_card("xxs", "kitti"))
     assert k.shape == (1, 3, 192, 636) and 0.0 <= k.min() and k.max() <= 1.0
+
+
+@pytest.mark.parametrize("dataset", ["nyu", "kitti"])
+def test_an_8_bit_gray_image_takes_exactly_the_colour_path(tmp_path, dataset):
+    import warnings
+
+    import cv2
+
+    gray = cv2.cvtColor(cv2.imread(str(IMAGES[0])), cv2.COLOR_BGR2GRAY)
+    path = tmp_path / "gray.png"
+    cv2.imwrite(str(path), gray)
+    card = official_card("xxs", dataset)
+    # The recipe: cv2.imread in colour, RGB, INTER_AREA on uint8, / 255, the card's normalization.
+    rgb = cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    h, w = card.input_size
+    x = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / np.float32(255)
+    if card.normalization == "standardize":
+        x = (x - x.mean(axis=(0, 1))) / x.std(axis=(0, 1))
+    ref = x.transpose(2, 0, 1)[None]
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        got = [preprocess(read_image(path), card), preprocess(gray[:, :, None], card)]
+    assert read_image(path).ndim == 2
+    for g in got:
+        np.testing.assert_array_equal(g, ref)
+    assert [str(w.message).split(":")[0] for w in seen] == ["grayscale input"] * 2

@@ -112,9 +112,16 @@ def preprocess(image: np.ndarray, card: ModelCard, bgr: bool = False) -> np.ndar
     """One image (H, W[, C]) -> (1, 3, H', W') float32 network input for ``card``.
 
     The resize happens on 8-bit data as the official recipe does (INTER_AREA on uint8, then
-    / 255); 16-bit and float images are resized in float.
+    / 255); 8-bit grayscale is first made 3-channel uint8, so that it gets exactly the numbers
+    of the same file read in colour (cv2.imread); 16-bit and float images are resized in float.
     """
     a = _not_empty(np.asarray(image))
+    if a.dtype == np.uint8 and a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    if a.dtype == np.uint8 and a.ndim == 2:
+        warnings.warn("grayscale input: replicating it to 3 channels; METER was trained on colour images",
+                      stacklevel=2)
+        a = np.repeat(a[:, :, None], 3, axis=2)
     if a.dtype == np.uint8 and a.ndim == 3 and a.shape[2] in (3, 4):
         a = a[:, :, :3]
         if bgr:
