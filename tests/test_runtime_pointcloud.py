@@ -21,7 +21,8 @@ def test_default_camera_is_the_dataset_camera_scaled_to_the_image():
     cam = resolve_intrinsics(NYU, (640, 480))
     assert (cam.fx, cam.fy, cam.cx, cam.cy) == pytest.approx((fx, fy, cx, cy))
     half = resolve_intrinsics(NYU, (320, 240))
-    assert (half.fx, half.fy, half.cx, half.cy) == pytest.approx((fx / 2, fy / 2, cx / 2, cy / 2))
+    # Pixel centres map as (u + 0.5) * s - 0.5: (325.5824 + 0.5) / 2 - 0.5, (253.7362 + 0.5) / 2 - 0.5.
+    assert (half.fx, half.fy, half.cx, half.cy) == pytest.approx((fx / 2, fy / 2, 162.5412, 126.6181))
     kitti = resolve_intrinsics(official_card("xxs", "kitti"), (1242, 375))
     assert kitti.fx == pytest.approx(721.5377)
     given = resolve_intrinsics(NYU, (640, 480), fx=500.0)
@@ -164,13 +165,15 @@ def test_infer_records_the_camera_in_the_item_and_the_ply(tmp_path):
     est = DepthEstimator(carded_onnx(tmp_path / "k.onnx", dataset="kitti", size=(64, 192)), threads=1)
     opts = batch.OutputOptions(npy=False, depth_png=False, color=False, pointcloud=True, ply_stride=8)
     item = batch.run_images(est, [STREET], tmp_path / "a", opts).items[0].to_dict()
-    assert item["intrinsics"] == {"fx": 370.645, "fy": 452.1636, "cx": 313.1231, "cy": 108.3218}
+    # KITTI's camera at 1242x375 scaled to 638x235: cx' = (609.5593 + 0.5) * 638 / 1242 - 0.5 = 312.87989806...,
+    # cy' = (172.854 + 0.5) * 235 / 375 - 0.5 = 108.13517333...
+    assert item["intrinsics"] == {"fx": 370.645, "fy": 452.1636, "cx": 312.8799, "cy": 108.1352}
     assert [n for n in item["notes"] if "scaled non-uniformly" in n] == [default_camera_note(est.card, (638, 235))]
     header = (tmp_path / "a" / "street.ply").read_bytes()[:300]
-    assert b"\ncomment intrinsics fx 370.6449699 fy 452.1636253 cx 313.1230543 cy 108.32184 size 638x235\n" in header
+    assert b"\ncomment intrinsics fx 370.6449699 fy 452.1636253 cx 312.8798981 cy 108.1351733 size 638x235\n" in header
     own = batch.OutputOptions(npy=False, depth_png=False, color=False, pointcloud=True, ply_stride=8, fx=400.0)
     item = batch.run_images(est, [STREET], tmp_path / "b", own).items[0].to_dict()
-    assert item["intrinsics"] == {"fx": 400.0, "fy": 400.0, "cx": 313.1231, "cy": 108.3218}
+    assert item["intrinsics"] == {"fx": 400.0, "fy": 400.0, "cx": 312.8799, "cy": 108.1352}
     assert "notes" not in item
     assert "intrinsics" not in batch.run_images(est, [STREET], tmp_path / "c", batch.OutputOptions()).items[0].to_dict()
     video = tmp_path / "clip.avi"

@@ -28,10 +28,13 @@ class Intrinsics:
     size_wh: Tuple[int, int]
 
     def scaled_to(self, size_wh: Tuple[int, int]) -> "Intrinsics":
-        """The same camera for the image resized to ``size_wh`` (each axis on its own)."""
+        """The same camera for the image resized to ``size_wh`` (each axis on its own). Pixel
+        centres are at integer coordinates, so the image's edges are at -0.5 and W - 0.5, and
+        a resize maps u to (u + 0.5) * s - 0.5: cx' = (cx + 0.5) * sx - 0.5, fx' = fx * sx."""
         sx = float(size_wh[0]) / self.size_wh[0]
         sy = float(size_wh[1]) / self.size_wh[1]
-        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, (int(size_wh[0]), int(size_wh[1])))
+        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
+                          (int(size_wh[0]), int(size_wh[1])))
 
     def as_dict(self) -> Dict[str, float]:
         """{fx, fy, cx, cy} in pixels (the item JSON of ``infer``)."""
