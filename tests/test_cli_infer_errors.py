@@ -346,3 +346,29 @@ def test_a_video_that_cannot_be_opened_among_other_inputs_is_a_failed_item(nyu_x
     r = infer(IMG1, junk, "--model", nyu_xxs_onnx, "-o", tmp_path / "o2")
     assert r.exit_code == 1 and "skipped: cannot open %s: not a video OpenCV can decode" % junk in r.stderr
     refused(infer(junk, "--model", nyu_xxs_onnx, "-o", tmp_path / "o3"), "cannot open %s" % junk, out=tmp_path / "o3")
+
+
+def test_a_truncated_video_is_run_and_noted(nyu_xxs_onnx, tmp_path):
+    video = make_video(tmp_path / "clip.avi", n=10)
+    out = tmp_path / "out"
+    r = infer(video, "--model", nyu_xxs_onnx, "-o", out, "--json")
+    assert r.exit_code == 0 and "notes" not in json.loads(r.stdout)["items"][0]       # a whole video: no note
+    data = video.read_bytes()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(data[: len(data) * 6 // 10])      # the header still says 10 frames
+    cap = cv2.VideoCapture(str(cut))
+    assert cap.get(cv2.CAP_PROP_FRAME_COUNT) == 10
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    assert 1 <= n < 10
+    note = "the video ended after %d of the 10 frames its header counts: it is probably truncated (re-copy it for " \
+           "the rest)" % n
+    r = infer(cut, "--model", nyu_xxs_onnx, "-o", tmp_path / "o2", "--json")
+    assert r.exit_code == 0, r.output
+    item = json.loads(r.stdout)["items"][0]
+    assert item["frames"] == n and item["notes"] == [note]
+    r = infer(cut, "--model", nyu_xxs_onnx, "-o", tmp_path / "o3")
+    assert "note: %s: %s" % (cut, note) in r.stderr
+    r = infer(video, "--model", nyu_xxs_onnx, "-o", tmp_path / "o4", "--max-frames", "4", "--json")
+    assert "notes" not in json.loads(r.stdout)["items"][0]                             # shortened on purpose

@@ -613,6 +613,9 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
                                            opts.fx, opts.fy, opts.cx, opts.cy)
         item.intrinsics = cam.as_dict()
         item.notes.extend(cam_notes)
+    if source.cut_short:
+        item.notes.append("the video ended after %d of the %d frames its header counts: it is probably truncated "
+                          "(re-copy it for the rest)" % (source.frames_read, source.frame_count))
     if opts.pointcloud and not opts.frames:
         item.notes.append("no point cloud for a %s without --frames (add --frames for one PLY per frame)"
                           % ("camera" if source.is_camera else "video"))

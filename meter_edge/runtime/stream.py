@@ -117,6 +117,9 @@ class VideoSource:
             self.frame_count = min(self.frame_count, max_frames)
         self.max_frames = max_frames
         self.size_hw = tuple(first.shape[:2])
+        self.frames_read = 0
+        # Set when the file ended before the frames its header counts (a truncated video).
+        self.cut_short = False
 
     def __iter__(self) -> Iterator[SourceItem]:
         n = 0
@@ -127,9 +130,11 @@ class VideoSource:
                 else:
                     ok, frame = self._cap.read()
                     if not ok or frame is None:
+                        self.cut_short = self.frame_count is not None and n < self.frame_count
                         return
-                yield n, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
                 n += 1
+                self.frames_read = n
+                yield n - 1, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
         finally:
             self.close()
 
