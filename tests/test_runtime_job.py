@@ -177,3 +177,11 @@ def test_ctrl_c_during_a_videos_first_frame_is_the_interrupted_path(nyu_xxs_onnx
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
         "1_image.npy", "1_image_color.png", "1_image_depth.png"]    # no video, no empty frames folder
     assert out.report.files == 3 and out.report.stream.frames == 1
+
+
+def test_the_runs_write_time_is_the_items_write_time(nyu_xxs_onnx, tmp_path):
+    lines = []
+    req = job.InferRequest(inputs=[str(IMG)], model=nyu_xxs_onnx, output_dir=tmp_path / "out", threads=1)
+    d = job.run_infer(req, notify=lines.append).to_dict()   # the progress display is not in either
+    assert d["mean_ms"]["write"] == d["items"][0]["timings_ms"]["write"] > 0
+    assert d["mean_ms"] == {k: d["items"][0]["timings_ms"][k] for k in d["mean_ms"]}

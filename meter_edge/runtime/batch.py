@@ -359,6 +359,7 @@ class ItemResult:
     files: int = 0  # files written: the outputs, plus every per-frame file of a video
     depth_min_m: Optional[float] = None
     depth_max_m: Optional[float] = None
+    # ms per stage (stream.STAGES); "write": making and writing the outputs, as in the run's mean_ms
     timings_ms: Dict[str, float] = field(default_factory=dict)
     intrinsics: Optional[Dict[str, float]] = None  # the point cloud's camera {fx, fy, cx, cy}
 
@@ -503,7 +504,7 @@ def run_images(estimator: Any, images: Sequence[Path], out_dir: Path, opts: Outp
             cam, cam_notes = pointcloud_camera(estimator.card, (depth.shape[1], depth.shape[0]),
                                                opts.fx, opts.fy, opts.cx, opts.cy)
         written = write_depth_outputs(plans[i], image, depth, estimator.card, opts, cam)
-        timings["write"] = (time.perf_counter() - t0) * 1e3
+        timings["write"] = (time.perf_counter() - t0) * 1e3  # the outputs only (the stream keeps this value)
         finite = depth[np.isfinite(depth)]
         res = ItemResult(str(images[i]), True, written,
                          notes=_image_notes(image, read_notes.pop(i, ()), estimator.card.input_size) + cam_notes,
@@ -564,6 +565,7 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
     frame_files = [0]
 
     def sink(i: int, image: np.ndarray, depth: np.ndarray, timings: Dict[str, float]) -> None:
+        t0 = time.perf_counter()
         color = colorize_for(depth, estimator.card, opts.range_mode)
         writers["color_video"].write(color)
         if "side_by_side_video" in writers:
@@ -573,6 +575,7 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
             written = write_depth_outputs({k: plan["frames_dir"] / v for k, v in names.items()}, image, depth,
                                           estimator.card, frame_opts)
             frame_files[0] += len(written)
+        timings["write"] = (time.perf_counter() - t0) * 1e3  # as run_images measures it: the outputs only
         finite = depth[np.isfinite(depth)]
         if finite.size:
             ranges.append((float(finite.min()), float(finite.max())))

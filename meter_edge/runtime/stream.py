@@ -8,7 +8,11 @@ Three stages, each on its own thread, in order (one thread per stage keeps frame
 
 The queues hold a few frames (``queue_size``), so memory stays bounded when one stage is slower
 than another and a live camera is never buffered without limit. Per-stage times are measured
-for every frame (decode, preprocess, inference, postprocess, write). Torch-free, Python 3.8.
+for every frame (decode, preprocess, inference, postprocess, write). ``write`` is the sink's
+time, or what the sink itself puts in ``timings["write"]`` (the sinks of :mod:`.batch` time the
+making and writing of the outputs: colour map, encoding, files, not their bookkeeping or the
+progress display), so a run's mean and an item's ``timings_ms`` measure the same thing.
+Torch-free, Python 3.8.
 """
 import queue
 import threading
@@ -235,7 +239,7 @@ def run_stream(estimator: Any, source: Iterable[SourceItem], sink: Sink, *,
                 t1 = time.perf_counter()
                 timings["postprocess"] = (t1 - t0) * 1e3
                 sink(key, image, depth, timings)
-                timings["write"] = (time.perf_counter() - t1) * 1e3
+                timings.setdefault("write", (time.perf_counter() - t1) * 1e3)  # unless the sink measured it
                 for s in STAGES:
                     report.stage_ms[s].append(timings.get(s, 0.0))
                 report.frames += 1
