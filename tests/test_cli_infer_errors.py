@@ -186,9 +186,10 @@ def test_errors_are_the_only_line_even_after_checks_that_need_the_model(nyu_xxs_
     refused(infer(IMG1, "--model", nyu_xxs_onnx, "-o", tmp_path / "file"), "file exists and is not a folder")
     refused(infer(IMG1, "--model", nyu_xxs_onnx, "-o", tmp_path / "file" / "sub"), "cannot create folder")
     refused(infer(IMG1, "--model", nyu_xxs_onnx, "-o", "/proc/meter-edge-x"), "cannot create folder /proc/meter-edge-x")
-    # A video among the inputs is opened before any work: the image is not written either.
+    # A video alone is opened before the model loads (among other inputs it is a failed item:
+    # test_a_video_that_cannot_be_opened_among_other_inputs_is_a_failed_item).
     (tmp_path / "junk.avi").write_bytes(b"\x00junk" * 100)
-    refused(infer(IMG1, tmp_path / "junk.avi", "--model", nyu_xxs_onnx, "-o", tmp_path / "v"),
+    refused(infer(tmp_path / "junk.avi", "--model", nyu_xxs_onnx, "-o", tmp_path / "v"),
             "cannot open %s: not a video" % (tmp_path / "junk.avi"), out=tmp_path / "v")
     assert not (tmp_path / "v").exists()
 
