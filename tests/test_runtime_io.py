@@ -233,8 +233,9 @@ def test_os_errors_while_writing_are_one_line_naming_the_file(tmp_path, monkeypa
 
     monkeypatch.setattr(os, "fsync", full)           # a stand-in for a full disk
     depth = np.full((4, 4), 2.0, np.float32)
+    cam = Intrinsics(5.0, 5.0, 2.0, 2.0, (4, 4))
     for path, write in ((tmp_path / "a_depth.png", lambda p: io.write_depth_png(p, depth)),
-                        (tmp_path / "a.ply", lambda p: write_pointcloud(p, depth, Intrinsics(5.0, 5.0, 2.0, 2.0, (4, 4))))):
+                        (tmp_path / "a.ply", lambda p: write_pointcloud(p, depth, cam))):
         with pytest.raises(OutputError, match=r"^cannot write %s \(No space left on device\): free space or choose "
                            r"another output folder$" % re.escape(str(path))):
             write(path)

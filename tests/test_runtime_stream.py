@@ -181,4 +181,5 @@ def test_ctrl_c_in_a_batch_writes_exactly_the_first_images(est, images, tmp_path
     assert [it.input for it in report.items] == [str(p) for p in paths[:n]]
     assert sorted(p.name for p in out.iterdir()) == ["img%02d.npy" % k for k in range(n)]
     for k in range(n):
-        np.testing.assert_array_equal(np.load(str(out / ("img%02d.npy" % k))), est.predict(read_image(paths[k])).depth_m)
+        np.testing.assert_array_equal(np.load(str(out / ("img%02d.npy" % k))),
+                                      est.predict(read_image(paths[k])).depth_m)
