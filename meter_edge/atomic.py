@@ -4,6 +4,7 @@ The one implementation every writer in meter-edge uses (exports, sidecars, engin
 reports, checkpoints). Torch-free and dependency-free, Python 3.8.
 """
 import contextlib
+import errno
 import os
 import tempfile
 from pathlib import Path
@@ -52,28 +53,82 @@ def probe_writable(folder: PathLike) -> Optional[str]:
     return None
 
 
+DEFAULT_NAME_MAX = 255  # bytes; most Linux filesystems
+
+
+def name_max(folder: PathLike) -> int:
+    """The longest file name (in bytes) the filesystem of ``folder`` (or of its nearest existing
+    parent) takes: os.pathconf's PC_NAME_MAX, else :data:`DEFAULT_NAME_MAX`."""
+    d = Path(folder)
+    while not d.exists() and d != d.parent:
+        d = d.parent
+    try:
+        return int(os.pathconf(str(d), "PC_NAME_MAX"))
+    except (OSError, ValueError, AttributeError):
+        return DEFAULT_NAME_MAX
+
+
+# mkstemp puts 8 random characters between prefix and suffix; a temporary name is at most this
+# many bytes longer than the final one (or TEMP_NAME_MIN long), and never over the folder's limit.
+TEMP_NAME_EXTRA = 3
+TEMP_NAME_MIN = 32
+
+
 def temp_path_for(path: PathLike) -> Path:
     """A new empty temporary file next to ``path`` that keeps its extension
-    (``.name.XXXX.part.png``: encoders such as cv2.imwrite and np.savez choose the format from
-    it). Raises OutputError when the folder cannot be written."""
+    (``.name.XXXXXXXX.part.png``: encoders such as cv2.imwrite and np.savez choose the format
+    from it). The name's stem is shortened so that the temporary name is at most
+    :data:`TEMP_NAME_EXTRA` bytes longer than ``path``'s name (a name that fits the folder, its
+    temporary one fits too). Raises OutputError when the folder cannot be written."""
     p = Path(path)
+    suffix = ".part%s" % p.suffix
+    limit = min(max(len(os.fsencode(p.name)) + TEMP_NAME_EXTRA, TEMP_NAME_MIN), name_max(p.parent))
+    stem = p.stem
+    while stem and len(os.fsencode(".%s.%s%s" % (stem, "X" * 8, suffix))) > limit:
+        stem = stem[:-1]
     try:
-        fd, tmp = tempfile.mkstemp(prefix=".%s." % p.stem, suffix=".part%s" % p.suffix, dir=str(p.parent))
+        fd, tmp = tempfile.mkstemp(prefix=".%s." % stem, suffix=suffix, dir=str(p.parent))
     except OSError as exc:
-        raise OutputError("cannot write in %s (%s): choose another output folder"
-                          % (p.parent, exc.strerror or exc)) from None
+        raise output_error(p, exc) from None
     os.close(fd)
     os.chmod(tmp, FILE_MODE)
     return Path(tmp)
 
 
+def output_error(path: PathLike, exc: OSError) -> OutputError:
+    """The one line for an OSError while writing ``path``: the file, the OS's reason, what to do."""
+    code = exc.errno
+    if code in (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)):
+        advice = "free space or choose another output folder"
+    elif code in (errno.EISDIR, errno.ENOTEMPTY):
+        advice = "a folder has that name: move it away or choose another output folder"
+    elif code == errno.ENAMETOOLONG:
+        advice = "the name is too long for the filesystem: rename the input or choose a shorter output path"
+    elif code in (errno.EACCES, errno.EPERM, errno.EROFS):
+        advice = "choose a writable output folder"
+    else:
+        advice = "check the output folder, or choose another"
+    return OutputError("cannot write %s (%s): %s" % (path, exc.strerror or exc, advice))
+
+
+@contextlib.contextmanager
+def os_errors_named(path: PathLike) -> Iterator[None]:
+    """Turn an OSError in the block (ENOSPC, EISDIR, ENAMETOOLONG...) into :func:`output_error`."""
+    try:
+        yield
+    except OSError as exc:
+        raise output_error(path, exc) from None
+
+
 @contextlib.contextmanager
 def atomic_path(path: PathLike) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; on success rename it onto ``path``, else delete it."""
+    """Yield a temporary path next to ``path``; on success rename it onto ``path``, else delete it.
+    The rename's OSError (a folder with that name) is an OutputError naming ``path``."""
     tmp = temp_path_for(path)
     try:
         yield tmp
-        os.replace(str(tmp), str(path))
+        with os_errors_named(path):
+            os.replace(str(tmp), str(path))
     except BaseException:
         if tmp.exists():
             tmp.unlink()
@@ -81,8 +136,9 @@ def atomic_path(path: PathLike) -> Iterator[Path]:
 
 
 def write_bytes_atomic(path: PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file and a rename."""
-    with atomic_path(path) as tmp:
+    """Write ``data`` to ``path`` through a temporary file and a rename; OutputError naming
+    ``path`` and the OS's reason when it cannot be written (a full disk...)."""
+    with atomic_path(path) as tmp, os_errors_named(path):
         with open(str(tmp), "wb") as f:
             f.write(data)
             f.flush()

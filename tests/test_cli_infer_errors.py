@@ -186,9 +186,10 @@ def test_errors_are_the_only_line_even_after_checks_that_need_the_model(nyu_xxs_
     refused(infer(IMG1, "--model", nyu_xxs_onnx, "-o", tmp_path / "file"), "file exists and is not a folder")
     refused(infer(IMG1, "--model", nyu_xxs_onnx, "-o", tmp_path / "file" / "sub"), "cannot create folder")
     refused(infer(IMG1, "--model", nyu_xxs_onnx, "-o", "/proc/meter-edge-x"), "cannot create folder /proc/meter-edge-x")
-    # A video among the inputs is opened before any work: the image is not written either.
+    # A video alone is opened before the model loads (among other inputs it is a failed item:
+    # test_a_video_that_cannot_be_opened_among_other_inputs_is_a_failed_item).
     (tmp_path / "junk.avi").write_bytes(b"\x00junk" * 100)
-    refused(infer(IMG1, tmp_path / "junk.avi", "--model", nyu_xxs_onnx, "-o", tmp_path / "v"),
+    refused(infer(tmp_path / "junk.avi", "--model", nyu_xxs_onnx, "-o", tmp_path / "v"),
             "cannot open %s: not a video" % (tmp_path / "junk.avi"), out=tmp_path / "v")
     assert not (tmp_path / "v").exists()
 
@@ -302,6 +303,73 @@ def test_a_video_in_an_input_folder_is_noted_not_silently_skipped(nyu_xxs_onnx, 
     make_video(photos / "clip.avi")
     r = infer(photos, "--model", nyu_xxs_onnx, "-o", tmp_path / "out")
     assert r.exit_code == 0, r.output
-    assert ("note: %s: 1 video not read (a folder gives its images; name a video to run it, e.g. %s)"
-            % (photos, photos / "clip.avi")) in r.stderr
+    note = ("%s: 1 video not read (a folder gives its images; name a video to run it, e.g. %s)"
+            % (photos, photos / "clip.avi"))
+    assert "note: " + note in r.stderr
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.npy", "a_color.png", "a_depth.png"]
+    r = infer(photos, "--model", nyu_xxs_onnx, "-o", tmp_path / "o2", "--json")
+    assert r.exit_code == 0 and json.loads(r.stdout)["notes"] == [note]     # in the report too
+    (photos / "a.png").unlink()
+    make_video(photos / "clip2.avi")
+    refused(infer(photos, "--model", nyu_xxs_onnx, "-o", tmp_path / "o3"),
+            "folder %s holds 2 videos and no images: a folder gives its images; pass the videos as files, e.g. %s"
+            % (photos, photos / "clip.avi"), out=tmp_path / "o3")
+
+
+def test_long_input_names_are_written_or_refused_by_the_filesystems_limit(nyu_xxs_onnx, tmp_path):
+    out = tmp_path / "out"
+    near = tmp_path / ("x" * 235 + ".png")           # outputs of 245 bytes: fit in 255, their temporary files too
+    shutil.copy(IMG1, near)
+    r = infer(near, "--model", nyu_xxs_onnx, "-o", out)
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in out.iterdir()) == ["x" * 235 + s for s in (".npy", "_color.png", "_depth.png")]
+    for stem, nbytes in (("x" * 248, 258), ("ü" * 123, 256)):   # 2 bytes a character
+        long = tmp_path / (stem + ".png")
+        shutil.copy(IMG1, long)
+        refused(infer(long, "--model", nyu_xxs_onnx, "-o", tmp_path / "o2"),
+                "%s: its output %s...%s would have a %d-byte name, over the 255 a file name can have in %s: rename "
+                "the input to a shorter name" % (long, stem[:12], (stem + "_depth.png")[-12:], nbytes, tmp_path / "o2"),
+                out=tmp_path / "o2")
+
+
+def test_a_video_that_cannot_be_opened_among_other_inputs_is_a_failed_item(nyu_xxs_onnx, tmp_path):
+    junk = tmp_path / "junk.avi"
+    junk.write_bytes(b"RIFF but not really a video" * 10)
+    video = make_video(tmp_path / "clip.avi", n=2)
+    out = tmp_path / "out"
+    r = infer(IMG1, junk, video, "--model", nyu_xxs_onnx, "-o", out, "--json")
+    assert r.exit_code == 1, r.output
+    d = json.loads(r.stdout)
+    assert [(it["input"], it["ok"]) for it in d["items"]] == [(str(IMG1), True), (str(junk), False), (str(video), True)]
+    assert d["items"][1]["error"] == "cannot open %s: not a video OpenCV can decode" % junk
+    assert sorted(p.name for p in out.iterdir()) == ["1_image.npy", "1_image_color.png", "1_image_depth.png",
+                                                      "clip_color.avi"]
+    r = infer(IMG1, junk, "--model", nyu_xxs_onnx, "-o", tmp_path / "o2")
+    assert r.exit_code == 1 and "skipped: cannot open %s: not a video OpenCV can decode" % junk in r.stderr
+    refused(infer(junk, "--model", nyu_xxs_onnx, "-o", tmp_path / "o3"), "cannot open %s" % junk, out=tmp_path / "o3")
+
+
+def test_a_truncated_video_is_run_and_noted(nyu_xxs_onnx, tmp_path):
+    video = make_video(tmp_path / "clip.avi", n=10)
+    out = tmp_path / "out"
+    r = infer(video, "--model", nyu_xxs_onnx, "-o", out, "--json")
+    assert r.exit_code == 0 and "notes" not in json.loads(r.stdout)["items"][0]       # a whole video: no note
+    data = video.read_bytes()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(data[: len(data) * 6 // 10])      # the header still says 10 frames
+    cap = cv2.VideoCapture(str(cut))
+    assert cap.get(cv2.CAP_PROP_FRAME_COUNT) == 10
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    assert 1 <= n < 10
+    note = "the video ended after %d of the 10 frames its header counts: it is probably truncated (re-copy it for " \
+           "the rest)" % n
+    r = infer(cut, "--model", nyu_xxs_onnx, "-o", tmp_path / "o2", "--json")
+    assert r.exit_code == 0, r.output
+    item = json.loads(r.stdout)["items"][0]
+    assert item["frames"] == n and item["notes"] == [note]
+    r = infer(cut, "--model", nyu_xxs_onnx, "-o", tmp_path / "o3")
+    assert "note: %s: %s" % (cut, note) in r.stderr
+    r = infer(video, "--model", nyu_xxs_onnx, "-o", tmp_path / "o4", "--max-frames", "4", "--json")
+    assert "notes" not in json.loads(r.stdout)["items"][0]                             # shortened on purpose

@@ -1,4 +1,6 @@
 """Image decoding with clear errors, atomic writers, the video writer and the sample image."""
+import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -87,7 +89,8 @@ def test_writers_leave_no_partial_file(tmp_path):
         io.write_npy(target, np.array([object()], dtype=object))  # pickling refused mid-write
     np.testing.assert_array_equal(np.load(target), np.zeros(3))  # the old file is intact
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.npy"]
-    with pytest.raises(OutputError, match="cannot write in"):
+    with pytest.raises(OutputError, match=r"^cannot write %s \(No such file or directory\): check the output folder"
+                       % re.escape(str(tmp_path / "no" / "such" / "x.npy"))):
         io.write_npy(tmp_path / "no" / "such" / "x.npy", np.zeros(1))
     assert (target.stat().st_mode & 0o777) == io.FILE_MODE  # not mkstemp's 0600
 
@@ -164,6 +167,118 @@ def test_video_writer_renames_at_close_and_abort_deletes(tmp_path):
             w.write(frames[0])
             raise RuntimeError("stream failed")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["v.avi"]
+
+
+class _FullDisk:
+    """A stand-in for cv2.VideoWriter on a disk that fills up: a real writer whose file is cut
+    to ``keep`` of its bytes at release (cv2.VideoWriter reports no write error)."""
+
+    real = cv2.VideoWriter
+
+    def __init__(self, keep):
+        self.keep = keep
+
+    def __call__(self, path, *args):
+        stand_in = self
+
+        class Writer:
+            def __init__(self):
+                self.w = stand_in.real(path, *args)
+
+            def isOpened(self):
+                return self.w.isOpened()
+
+            def write(self, frame):
+                self.w.write(frame)
+
+            def release(self):
+                self.w.release()
+                size = os.path.getsize(path)
+                with open(path, "r+b") as f:
+                    f.truncate(int(size * stand_in.keep))
+
+        return Writer()
+
+
+@pytest.mark.parametrize("keep, why", [(0.5, r"its last frame \(50 of 50\) cannot be read back"),
+                                       (0.0, r"0 bytes after 50 frames")])
+def test_video_writer_refuses_a_file_cut_short(tmp_path, monkeypatch, keep, why):
+    monkeypatch.setattr(cv2, "VideoWriter", _FullDisk(keep))
+    w = io.AtomicVideoWriter(tmp_path / "v.avi", fps=12)
+    for v in range(50):
+        w.write(np.full((48, 64, 3), v * 5, np.uint8))
+    with pytest.raises(OutputError, match=r"^video %s came out incomplete \(%s\): is the disk full\? free space "
+                       r"or choose another --output-dir, and run again$" % (re.escape(str(tmp_path / "v.avi")), why)):
+        w.close()
+    assert list(tmp_path.iterdir()) == []                      # the temporary file is deleted
+    monkeypatch.setattr(cv2, "VideoWriter", _FullDisk(1.0))    # the whole file: accepted
+    w = io.AtomicVideoWriter(tmp_path / "v.avi", fps=12)
+    for v in range(50):
+        w.write(np.full((48, 64, 3), v * 5, np.uint8))
+    assert w.close() == tmp_path / "v.avi" and [p.name for p in tmp_path.iterdir()] == ["v.avi"]
+
+
+def test_os_errors_while_writing_are_one_line_naming_the_file(tmp_path, monkeypatch):
+    import errno
+
+    from meter_edge.runtime.pointcloud import Intrinsics, write_pointcloud
+
+    (tmp_path / "d.npy").mkdir()                     # a folder where the file goes: EISDIR at the rename
+    with pytest.raises(OutputError, match=r"^cannot write %s \(Is a directory\): a folder has that name: move it "
+                       r"away or choose another output folder$" % re.escape(str(tmp_path / "d.npy"))):
+        io.write_npy(tmp_path / "d.npy", np.zeros((2, 2), np.float32))
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)           # a stand-in for a full disk
+    depth = np.full((4, 4), 2.0, np.float32)
+    cam = Intrinsics(5.0, 5.0, 2.0, 2.0, (4, 4))
+    for path, write in ((tmp_path / "a_depth.png", lambda p: io.write_depth_png(p, depth)),
+                        (tmp_path / "a.ply", lambda p: write_pointcloud(p, depth, cam))):
+        with pytest.raises(OutputError, match=r"^cannot write %s \(No space left on device\): free space or choose "
+                           r"another output folder$" % re.escape(str(path))):
+            write(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npy"]   # no temporary file left
+
+
+def _with_thumbnail(jpeg: bytes, thumb: bytes) -> bytes:
+    """``jpeg`` with an APP1 segment holding a whole small JPEG (as an EXIF thumbnail does)."""
+    body = b"Exif\x00\x00" + thumb
+    return jpeg[:2] + b"\xff\xe1" + (len(body) + 2).to_bytes(2, "big") + body + jpeg[2:]
+
+
+@pytest.mark.parametrize("progressive", [0, 1])
+def test_a_jpeg_with_a_long_trailer_is_read_and_a_cut_one_refused(tmp_path, progressive):
+    rgb = io.read_image(ICL_JPG)
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_PROGRESSIVE, progressive])
+    jpeg = buf.tobytes()
+    thumb = cv2.imencode(".jpg", cv2.resize(rgb, (64, 48)))[1].tobytes()
+    expected = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    # A motion photo: the image, then an MP4 (here 200 KB that even hold FF D9 pairs) after its EOI.
+    trailer = b"\x00\x00\x00\x18ftypmp42" + np.random.default_rng(0).integers(0, 256, 200000, np.uint8).tobytes()
+    (tmp_path / "motion.jpg").write_bytes(_with_thumbnail(jpeg, thumb) + trailer)
+    np.testing.assert_array_equal(io.read_image(tmp_path / "motion.jpg"), expected)
+    # Really cut: within the scan data, and with an EXIF thumbnail whose own EOI comes first.
+    for name, data in (("cut.jpg", jpeg[: len(jpeg) * 2 // 3]),
+                       ("cut_thumb.jpg", _with_thumbnail(jpeg, thumb)[: len(jpeg) * 2 // 3])):
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(InputError, match=r"%s is truncated \(a JPEG without its end-of-image marker\): re-copy "
+                           r"or re-save the image$" % re.escape(str(tmp_path / name))):
+            io.read_image(tmp_path / name)
+
+
+def test_temporary_names_are_never_much_longer_than_the_name(tmp_path):
+    from meter_edge.atomic import temp_path_for
+
+    for name in ("a.npy", "1_image_depth.png", "y" * 200 + "_color.png", "x" * 251 + ".npy", "ü" * 122 + ".png"):
+        tmp = temp_path_for(tmp_path / name)
+        n, t = len(os.fsencode(name)), len(os.fsencode(tmp.name))
+        assert t <= max(n + 3, 32) and t <= 255, (name, tmp.name)
+        assert tmp.name.startswith(".") and tmp.name.endswith(".part" + Path(name).suffix)
+        tmp.unlink()
+    tmp = temp_path_for(tmp_path / "1_image_depth.png")   # a short name keeps its whole stem
+    assert tmp.name.startswith(".1_image_depth.") and len(tmp.name) == len(".1_image_depth.") + 8 + len(".part.png")
 
 
 def test_sample_image_is_shipped_and_rebuilds_identically():

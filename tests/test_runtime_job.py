@@ -71,3 +71,117 @@ def test_a_tiny_image_gets_a_note_that_its_depth_is_unreliable(nyu_xxs_onnx, tmp
     assert tiny.ok and tiny.notes == ["a 30x40 input (HxW) is upsampled to the model's 192x256: its depth is "
                                       "unreliable"]
     assert full.notes == []
+
+
+def test_ctrl_c_during_the_images_starts_no_video_after_them(nyu_xxs_onnx, tmp_path):
+    import signal
+    import threading
+
+    import cv2
+
+    main = threading.main_thread().ident
+    steps = [0]
+
+    class Bar:
+        def __init__(self, total, what, hide):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def advance(self):
+            steps[0] += 1
+            if steps[0] == 2:
+                signal.pthread_kill(main, signal.SIGINT)
+
+        def __exit__(self, *exc):
+            pass
+
+    small = cv2.resize(cv2.imread(str(IMG)), (64, 48), interpolation=cv2.INTER_AREA)
+    images = []
+    for k in range(12):
+        p = tmp_path / ("img%02d.png" % k)
+        cv2.imwrite(str(p), np.roll(small, k, axis=1))
+        images.append(str(p))
+    video = tmp_path / "clip.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    for _ in range(5):
+        w.write(small)
+    w.release()
+    req = job.InferRequest(inputs=images + [str(video)], model=nyu_xxs_onnx, output_dir=tmp_path / "out",
+                           options=batch.OutputOptions(depth_png=False, color=False), threads=1)
+    out = job.run_infer(req, bar=Bar)
+    n = len(out.report.items)
+    assert out.exit_code == 130 and out.interrupted and 2 <= n < 12
+    assert [it.input for it in out.report.items] == images[:n]
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["img%02d.npy" % k for k in range(n)]
+    assert out.failure() == ("interrupted after %d of 13 inputs: every file written is complete, the rest was not "
+                             "started" % n)
+
+
+def _small_video(path, frames=6):
+    import cv2
+
+    small = cv2.resize(cv2.imread(str(IMG)), (64, 48), interpolation=cv2.INTER_AREA)
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    for k in range(frames):
+        w.write(np.roll(small, k, axis=1))
+    w.release()
+    return path
+
+
+def test_a_video_cut_short_by_a_full_disk_fails_its_item(nyu_xxs_onnx, tmp_path, monkeypatch):
+    import cv2
+
+    from test_runtime_io import _FullDisk
+
+    video = _small_video(tmp_path / "clip.avi")
+    monkeypatch.setattr(cv2, "VideoWriter", _FullDisk(0.5))
+    lines = []
+    req = job.InferRequest(inputs=[str(IMG), str(video)], model=nyu_xxs_onnx, output_dir=tmp_path / "out", threads=1)
+    out = job.run_infer(req, notify=lines.append)
+    why = ("video %s came out incomplete (it cannot be opened again after 6 frames): is the disk full? free "
+           "space or choose another --output-dir, and run again" % (tmp_path / "out" / "clip_color.avi"))
+    assert out.exit_code == 1 and [it.ok for it in out.report.items] == [True, False]
+    assert out.report.items[1].error == why and lines[-1] == "skipped: " + why
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+        "1_image.npy", "1_image_color.png", "1_image_depth.png"]      # no video, no temporary file
+    assert out.report.files == 3
+    alone = job.run_infer(job.InferRequest(inputs=[str(video)], model=nyu_xxs_onnx, output_dir=tmp_path / "o2",
+                                           threads=1))
+    assert alone.exit_code == 2 and alone.failure() == why.replace(str(tmp_path / "out"), str(tmp_path / "o2"))
+    assert not (tmp_path / "o2").exists()
+
+
+def test_ctrl_c_during_a_videos_first_frame_is_the_interrupted_path(nyu_xxs_onnx, tmp_path, monkeypatch):
+    import signal
+    import threading
+
+    from meter_edge.runtime.estimator import DepthEstimator
+
+    video = _small_video(tmp_path / "clip.avi")
+    real, calls, main = DepthEstimator.infer_raw, [0], threading.main_thread().ident
+
+    def infer_raw(self, x):
+        calls[0] += 1
+        if calls[0] == 2:  # the video's first frame (the image was the first call)
+            signal.pthread_kill(main, signal.SIGINT)
+        return real(self, x)
+
+    monkeypatch.setattr(DepthEstimator, "infer_raw", infer_raw)
+    req = job.InferRequest(inputs=[str(IMG), str(video)], model=nyu_xxs_onnx, output_dir=tmp_path / "out",
+                           options=batch.OutputOptions(frames=True), threads=1)
+    out = job.run_infer(req)
+    assert out.exit_code == 130 and [it.input for it in out.report.items] == [str(IMG)]
+    assert out.failure() == "interrupted after 1 of 2 inputs: every file written is complete, the rest was not started"
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+        "1_image.npy", "1_image_color.png", "1_image_depth.png"]    # no video, no empty frames folder
+    assert out.report.files == 3 and out.report.stream.frames == 1
+
+
+def test_the_runs_write_time_is_the_items_write_time(nyu_xxs_onnx, tmp_path):
+    lines = []
+    req = job.InferRequest(inputs=[str(IMG)], model=nyu_xxs_onnx, output_dir=tmp_path / "out", threads=1)
+    d = job.run_infer(req, notify=lines.append).to_dict()   # the progress display is not in either
+    assert d["mean_ms"]["write"] == d["items"][0]["timings_ms"]["write"] > 0
+    assert d["mean_ms"] == {k: d["items"][0]["timings_ms"][k] for k in d["mean_ms"]}

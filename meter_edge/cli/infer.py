@@ -63,7 +63,8 @@ def register(app: typer.Typer) -> None:
                                                          "--model: its preprocessing defaults."),
         output_dir: Optional[Path] = typer.Option(None, "--output-dir", "-o",
                                                   help="Output folder (created; default: a new depth-TIME/ here)."),
-        camera: Optional[int] = typer.Option(None, "--camera", help="Camera device index, e.g. 0 for /dev/video0."),
+        camera: Optional[int] = typer.Option(None, "--camera",
+                                             help="Camera device index (0 or more), e.g. 0 for /dev/video0."),
         sample: bool = typer.Option(False, "--sample", help="Add the bundled sample image to the inputs."),
         max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1,
                                                  help="Stop a video/camera after N frames."),
@@ -94,7 +95,8 @@ def register(app: typer.Typer) -> None:
         unit: Optional[Unit] = typer.Option(None, "--unit", help="Card-less model: unit of the raw output."),
         depth_cap: Optional[float] = typer.Option(None, "--depth-cap",
                                                   help="Depth cap in metres (overrides the card)."),
-        overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs (and remove a video's "
+                                       "old frame files from STEM_frames/)."),
         as_json: bool = typer.Option(False, "--json", help="Machine-readable report on stdout."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     ) -> None:

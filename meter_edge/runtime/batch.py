@@ -12,6 +12,7 @@ Torch-free, Python 3.8.
 """
 import glob
 import os
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,7 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Set,
 
 import numpy as np
 
+from ..atomic import name_max, os_errors_named
 from ..errors import InputError, OutputError, UsageError
 from .colormap import RANGE_MODES, colorize_for, side_by_side
 from .io import (AtomicVideoWriter, IMAGE_EXTENSIONS, check_output_dir, check_writable_dir, is_image_path,
@@ -26,7 +28,7 @@ from .io import (AtomicVideoWriter, IMAGE_EXTENSIONS, check_output_dir, check_wr
 from .pointcloud import (Intrinsics, check_camera_for, check_intrinsics, pointcloud_camera, resolve_intrinsics,
                          write_pointcloud)
 from .postprocess import UPSAMPLING
-from .stream import SourceItem, StreamReport, VideoSource, run_stream
+from .stream import SourceItem, StreamReport, VideoSource, check_camera_index, run_stream
 
 PathLike = Union[str, Path]
 GLOB_CHARS = "*?["
@@ -84,6 +86,8 @@ def collect_inputs(inputs: Sequence[PathLike], camera: Optional[int] = None) -> 
     folder without images; UsageError for no input at all or a camera mixed with files.
     """
     plan = InputPlan(camera=camera)
+    if camera is not None:
+        check_camera_index(camera)
     if camera is not None and inputs:
         raise UsageError("--camera runs alone: drop the file arguments or the --camera option")
     if camera is None and not inputs:
@@ -117,6 +121,10 @@ def collect_inputs(inputs: Sequence[PathLike], camera: Optional[int] = None) -> 
         elif p.is_dir():
             found = _images_in_folder(p)
             videos = _videos_in_folder(p)
+            if videos and not found:
+                raise InputError("folder %s holds %d video%s and no images: a folder gives its images; pass the "
+                                 "video%s as files, e.g. %s" % (p, len(videos), "" if len(videos) == 1 else "s",
+                                                                "" if len(videos) == 1 else "s", videos[0]))
             if videos:
                 plan.notes.append("%s: %d video%s not read (a folder gives its images; name a video to run it, "
                                   "e.g. %s)" % (p, len(videos), "" if len(videos) == 1 else "s", videos[0]))
@@ -203,8 +211,8 @@ def plan_outputs(plan: InputPlan, out_dir: Path, opts: OutputOptions) -> None:
     """Refuse, before any work, outputs of the whole run that exist (unless ``opts.overwrite``):
     every image's files and every stream's videos and frame folder. OutputError."""
     plan_image_outputs(plan.images, out_dir, opts)
-    for _, stem in plan.stream_sources():
-        plan_video_outputs(stem, out_dir, opts)
+    for source, stem in plan.stream_sources():
+        plan_video_outputs(stem, out_dir, opts, source)
 
 
 def output_names(stem: str, opts: OutputOptions) -> Dict[str, str]:
@@ -240,37 +248,84 @@ def _unique_stems(names: Sequence[str]) -> List[str]:
     return stems
 
 
-def _refuse_existing(paths: Sequence[Path], overwrite: bool) -> None:
+def _refuse_existing(paths: Sequence[Path], overwrite: bool, frames_dir: Optional[Path] = None) -> None:
+    """Refuse output files that exist (unless ``overwrite``) and, even with ``overwrite``, an
+    output file's name taken by a folder or the frames folder's by a file (no rename can
+    replace them). ``frames_dir`` is refused as existing when it holds anything."""
+    for p in paths:
+        if p.is_dir():
+            raise OutputError("%s is a folder where an output file goes: move it away or choose another --output-dir"
+                              % p)
+    if frames_dir is not None and frames_dir.exists() and not frames_dir.is_dir():
+        raise OutputError("%s is a file where the per-frame folder goes: move it away or choose another --output-dir"
+                          % frames_dir)
     if overwrite:
         return
     existing = [p for p in paths if p.exists()]
+    if frames_dir is not None and frames_dir.is_dir() and any(frames_dir.iterdir()):
+        existing.append(frames_dir)
     if existing:
         more = " (and %d more outputs)" % (len(existing) - 1) if len(existing) > 1 else ""
         raise OutputError("%s exists%s: pass --overwrite to replace, or choose another --output-dir"
                           % (existing[0], more))
 
 
+def _refuse_long_names(source: Any, paths: Sequence[Path], out_dir: Path) -> None:
+    """Refuse an input whose output names are longer than the output folder's filesystem takes
+    (before anything looks at them: a stat of such a name fails). OutputError naming the input."""
+    limit = name_max(out_dir)
+    for p in paths:
+        n = len(os.fsencode(p.name))
+        if n > limit:
+            raise OutputError("%s: its output %s...%s would have a %d-byte name, over the %d a file name can have in "
+                              "%s: rename the input to a shorter name" % (source, p.name[:12], p.name[-12:], n, limit,
+                                                                        out_dir))
+
+
 def plan_image_outputs(images: Sequence[Path], out_dir: Path, opts: OutputOptions) -> List[Dict[str, Path]]:
-    """Output paths per image (same order); OutputError if any exists and not ``opts.overwrite``."""
+    """Output paths per image (same order); OutputError if any exists and not ``opts.overwrite``,
+    or if a name is too long for the folder's filesystem."""
     stems = _unique_stems([p.stem for p in images])
     plans = [{k: out_dir / v for k, v in output_names(stem, opts).items()} for stem in stems]
+    for image, plan in zip(images, plans):
+        _refuse_long_names(image, list(plan.values()), out_dir)
     _refuse_existing([p for plan in plans for p in plan.values()], opts.overwrite)
     return plans
 
 
-def plan_video_outputs(stem: str, out_dir: Path, opts: OutputOptions) -> Dict[str, Path]:
-    """The output video(s) and, with ``opts.frames``, the per-frame folder of a video or camera."""
+def plan_video_outputs(stem: str, out_dir: Path, opts: OutputOptions, source: Any = None) -> Dict[str, Path]:
+    """The output video(s) and, with ``opts.frames``, the per-frame folder of a video or camera
+    (``source``, named in errors: the video's path; default ``stem``)."""
     plan = {"color_video": out_dir / ("%s_color.avi" % stem)}
     if opts.side_by_side:
         plan["side_by_side_video"] = out_dir / ("%s_side.avi" % stem)
     if opts.frames:
         plan["frames_dir"] = out_dir / ("%s_frames" % stem)
-    paths = [p for k, p in plan.items() if k != "frames_dir"]
-    frames_dir = plan.get("frames_dir")
-    if frames_dir is not None and frames_dir.is_dir() and any(frames_dir.iterdir()):
-        paths.append(frames_dir)
-    _refuse_existing(paths, opts.overwrite)
+    _refuse_long_names(source if source is not None else stem, list(plan.values()), out_dir)
+    _refuse_existing([p for k, p in plan.items() if k != "frames_dir"], opts.overwrite, plan.get("frames_dir"))
     return plan
+
+
+FRAME_STEM = "%06d"  # a video's frame k writes STEM_frames/000042.npy, 000042_depth.png, ...
+
+
+def _is_frame_file(name: str) -> bool:
+    """True for a name meter-edge gives a frame's output (:data:`FRAME_STEM` + an output suffix)."""
+    suffixes = output_names("", OutputOptions(side_by_side=True, pointcloud=True)).values()
+    return re.fullmatch(r"[0-9]{6,}(?:%s)" % "|".join(re.escape(x) for x in suffixes), name) is not None
+
+
+def remove_frame_files(frames_dir: Path) -> int:
+    """Delete the files of meter-edge's frame naming in ``frames_dir`` (a previous, longer run's
+    frames would stay beside the new ones); any other file is kept. Returns how many."""
+    removed = 0
+    for name in sorted(os.listdir(str(frames_dir))):
+        p = frames_dir / name
+        if _is_frame_file(name) and p.is_file() and not p.is_symlink():
+            with os_errors_named(p):
+                p.unlink()
+            removed += 1
+    return removed
 
 
 def new_output_dir(base: Optional[PathLike] = None) -> Path:
@@ -304,6 +359,7 @@ class ItemResult:
     files: int = 0  # files written: the outputs, plus every per-frame file of a video
     depth_min_m: Optional[float] = None
     depth_max_m: Optional[float] = None
+    # ms per stage (stream.STAGES); "write": making and writing the outputs, as in the run's mean_ms
     timings_ms: Dict[str, float] = field(default_factory=dict)
     intrinsics: Optional[Dict[str, float]] = None  # the point cloud's camera {fx, fy, cx, cy}
 
@@ -405,8 +461,8 @@ class InferReport:
 
     @property
     def files(self) -> int:
-        """Files written in all (per-frame files included)."""
-        return sum(it.files for it in self.items if it.ok)
+        """Files written in all (per-frame files included, also those of a video that failed)."""
+        return sum(it.files for it in self.items)
 
     def exit_code(self) -> int:
         """0 all written, 1 some inputs failed (the others written), 2 none written."""
@@ -448,7 +504,7 @@ def run_images(estimator: Any, images: Sequence[Path], out_dir: Path, opts: Outp
             cam, cam_notes = pointcloud_camera(estimator.card, (depth.shape[1], depth.shape[0]),
                                                opts.fx, opts.fy, opts.cx, opts.cy)
         written = write_depth_outputs(plans[i], image, depth, estimator.card, opts, cam)
-        timings["write"] = (time.perf_counter() - t0) * 1e3
+        timings["write"] = (time.perf_counter() - t0) * 1e3  # the outputs only (the stream keeps this value)
         finite = depth[np.isfinite(depth)]
         res = ItemResult(str(images[i]), True, written,
                          notes=_image_notes(image, read_notes.pop(i, ()), estimator.card.input_size) + cam_notes,
@@ -487,33 +543,39 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
               report: Optional[InferReport] = None) -> InferReport:
     """Depth for every frame of ``source`` (video file or camera) -> ``<stem>_color.avi`` (and
     ``<stem>_side.avi`` with side-by-side; per-frame files in ``<stem>_frames/`` with
-    ``opts.frames``). Ctrl-C ends a camera run and keeps what was recorded; an error deletes
-    the partial videos. Raises OutputError for existing outputs before any work. Point clouds
+    ``opts.frames``). Ctrl-C ends a camera run and keeps what was recorded (before the first
+    frame: no item is added, nothing is written); an error deletes the partial videos, and a
+    video cut short on disk fails its item. Raises OutputError for existing outputs before any work. Point clouds
     are per frame: without ``opts.frames`` none is written and the item's notes say so.
     """
     if opts.pointcloud and opts.frames:
         check_camera_for(estimator.card, opts.fx)
-    plan = plan_video_outputs(stem, out_dir, opts)
+    plan = plan_video_outputs(stem, out_dir, opts, source.name)
     check_writable_dir(out_dir)
     report = report if report is not None else InferReport(str(out_dir))
     frame_opts = None
+    made_frames_dir = opts.frames and not plan["frames_dir"].exists()
     if opts.frames:
         check_writable_dir(plan["frames_dir"])
+        if opts.overwrite:
+            remove_frame_files(plan["frames_dir"])
         frame_opts = opts
     writers = {k: AtomicVideoWriter(plan[k], source.fps) for k in ("color_video", "side_by_side_video") if k in plan}
     ranges = []  # type: List[Tuple[float, float]]
     frame_files = [0]
 
     def sink(i: int, image: np.ndarray, depth: np.ndarray, timings: Dict[str, float]) -> None:
+        t0 = time.perf_counter()
         color = colorize_for(depth, estimator.card, opts.range_mode)
         writers["color_video"].write(color)
         if "side_by_side_video" in writers:
             writers["side_by_side_video"].write(side_by_side(image, color))
         if frame_opts is not None:
-            names = output_names("%06d" % i, frame_opts)
+            names = output_names(FRAME_STEM % i, frame_opts)
             written = write_depth_outputs({k: plan["frames_dir"] / v for k, v in names.items()}, image, depth,
                                           estimator.card, frame_opts)
             frame_files[0] += len(written)
+        timings["write"] = (time.perf_counter() - t0) * 1e3  # as run_images measures it: the outputs only
         finite = depth[np.isfinite(depth)]
         if finite.size:
             ranges.append((float(finite.min()), float(finite.max())))
@@ -526,9 +588,27 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
         for w in writers.values():
             w.abort()
         raise
-    outputs = {k: str(w.close()) for k, w in writers.items()}
+    if stream.interrupted and stream.frames == 0:  # Ctrl-C before its first frame: not started
+        for w in writers.values():
+            w.abort()
+        if made_frames_dir and not any(plan["frames_dir"].iterdir()):
+            plan["frames_dir"].rmdir()
+        _merge_stream(report.stream, stream)
+        return report
+    outputs = {}  # type: Dict[str, str]
     if "frames_dir" in plan:
         outputs["frames_dir"] = str(plan["frames_dir"])
+    try:
+        for w in writers.values():
+            w.finish()  # every video checked before any is moved into place
+    except OutputError as exc:  # cut short (a full disk): this item fails, its videos are deleted
+        for w in writers.values():
+            w.abort()
+        report.items.append(ItemResult(source.name, False, outputs if frame_files[0] else {}, error=str(exc),
+                                       size_hw=tuple(source.size_hw), frames=stream.frames, files=frame_files[0]))
+        _merge_stream(report.stream, stream)
+        return report
+    outputs.update((k, str(w.commit())) for k, w in writers.items())
     item = ItemResult(source.name, True, outputs, size_hw=tuple(source.size_hw), frames=stream.frames,
                       files=len(writers) + frame_files[0], timings_ms=stream.mean_ms())
     if opts.pointcloud and opts.frames:
@@ -536,6 +616,9 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
                                            opts.fx, opts.fy, opts.cx, opts.cy)
         item.intrinsics = cam.as_dict()
         item.notes.extend(cam_notes)
+    if source.cut_short:
+        item.notes.append("the video ended after %d of the %d frames its header counts: it is probably truncated "
+                          "(re-copy it for the rest)" % (source.frames_read, source.frame_count))
     if opts.pointcloud and not opts.frames:
         item.notes.append("no point cloud for a %s without --frames (add --frames for one PLY per frame)"
                           % ("camera" if source.is_camera else "video"))

@@ -17,8 +17,8 @@ from typing import Iterator, List, Optional, Tuple, Union
 
 import numpy as np
 
-from ..atomic import (FILE_MODE, atomic_path, probe_writable, temp_path_for,  # noqa: F401 (FILE_MODE re-exported)
-                      write_bytes_atomic)
+from ..atomic import (FILE_MODE, atomic_path, os_errors_named, output_error, probe_writable,  # noqa: F401
+                      temp_path_for, write_bytes_atomic)
 from ..errors import InputError, OutputError
 from .preprocess import cv2
 
@@ -72,10 +72,54 @@ def _truncation(data: bytes) -> Optional[str]:
         if data[-12:-8] != b"\x00\x00\x00\x00" or data[-8:-4] != b"IEND":
             return "a PNG without its IEND end chunk"
     elif data[:2] == b"\xff\xd8":
-        # EOI (FF D9) ends a JPEG; some cameras append a few bytes of padding after it.
-        if b"\xff\xd9" not in data[-1024:]:
+        # EOI (FF D9) ends a JPEG. Phones append a whole MP4 after it (motion photos) and cameras
+        # padding, so it is looked for where the image's own markers lead, not at the file's end.
+        ended = _jpeg_reaches_eoi(data)
+        if ended is None:  # markers not as expected: the old rule, EOI near the end
+            ended = b"\xff\xd9" in data[-1024:]
+        if not ended:
             return "a JPEG without its end-of-image marker"
     return None
+
+
+def _jpeg_reaches_eoi(data: bytes) -> Optional[bool]:
+    """Walk a JPEG's markers from SOI: True when they lead to EOI after a scan's data, False when
+    the file ends first (cut short), None when the bytes are not laid out as markers. The
+    segments are skipped by their lengths, so an EXIF thumbnail's own SOS/EOI do not count."""
+    n, i, scanned = len(data), 2, False
+    while i + 1 < n:
+        if data[i] != 0xFF:
+            return None
+        m = data[i + 1]
+        if m == 0xFF:  # fill byte before a marker
+            i += 1
+            continue
+        if m == 0xD9:
+            return scanned
+        if m == 0x01 or 0xD0 <= m <= 0xD7:  # markers without a length
+            i += 2
+            continue
+        if i + 4 > n:
+            return False
+        length = (data[i + 2] << 8) | data[i + 3]
+        if length < 2:
+            return None
+        i += 2 + length
+        if m == 0xDA:  # a scan: entropy-coded bytes up to the next marker (FF 00 and RSTn are data)
+            scanned = True
+            while True:
+                j = data.find(b"\xff", i)
+                if j < 0 or j + 1 >= n:
+                    return False
+                nxt = data[j + 1]
+                if nxt == 0xFF:
+                    i = j + 1
+                elif nxt == 0x00 or 0xD0 <= nxt <= 0xD7:
+                    i = j + 2
+                else:
+                    i = j
+                    break
+    return False
 
 
 def read_image(path: PathLike, notes: Optional[List[str]] = None) -> np.ndarray:
@@ -203,7 +247,7 @@ def check_writable_dir(folder: PathLike, create: bool = True) -> Path:
 
 def write_npy(path: PathLike, array: np.ndarray) -> Path:
     """Save ``array`` as .npy atomically (np.save on an open file keeps the exact name)."""
-    with atomic_path(path) as tmp:
+    with atomic_path(path) as tmp, os_errors_named(path):
         with open(str(tmp), "wb") as f:
             np.save(f, np.asarray(array), allow_pickle=False)
     return Path(path)
@@ -247,12 +291,43 @@ def write_depth_png(path: PathLike, depth_m: np.ndarray) -> Path:
 VIDEO_FOURCC = {".avi": "MJPG", ".mp4": "mp4v", ".mkv": "MJPG", ".mov": "mp4v"}
 
 
+def _video_short(path: Path, frames: int) -> Optional[str]:
+    """Why the video file ``path`` does not hold the ``frames`` frames written to it, or None."""
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        return "it is gone: %s" % (exc.strerror or exc)
+    if size == 0:
+        return "0 bytes after %d frames" % frames
+    quiet_opencv()
+    # FFmpeg where the build has it: OpenCV's fallback MJPEG reader prints on stderr for a cut file.
+    registry = getattr(cv2, "videoio_registry", None)
+    ffmpeg = registry is not None and registry.hasBackend(cv2.CAP_FFMPEG)
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG if ffmpeg else cv2.CAP_ANY)
+    try:
+        if not cap.isOpened():
+            return "it cannot be opened again after %d frames" % frames
+        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        if count > 0 and count != frames:
+            return "it holds %d of the %d frames written" % (count, frames)
+        # The header's count is patched in at release, even when the frames before it were lost.
+        if frames > 1:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, frames - 1)
+        ok, last = cap.read()
+        if not ok or last is None:
+            return "its last frame (%d of %d) cannot be read back" % (frames, frames)
+    finally:
+        cap.release()
+    return None
+
+
 class AtomicVideoWriter:
     """cv2.VideoWriter that writes to a temporary name and renames it at :meth:`close`.
 
-    Frames are RGB uint8 of one size (taken from the first frame). :meth:`abort` (also on an
-    exception inside ``with``) deletes the partial file. Raises OutputError when OpenCV has no
-    encoder for the extension.
+    Frames are RGB uint8 of one size (taken from the first frame). :meth:`close` checks the file
+    before the rename (:meth:`finish`); :meth:`abort` (also on an exception inside ``with``)
+    deletes the partial file. Raises OutputError when OpenCV has no encoder for the extension,
+    or when the file it wrote is cut short.
     """
 
     def __init__(self, path: PathLike, fps: float) -> None:
@@ -281,18 +356,39 @@ class AtomicVideoWriter:
         self._writer.write(cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
         self.frames += 1
 
-    def close(self) -> Path:
-        """Finish the file and move it into place (nothing is written for zero frames)."""
+    def finish(self) -> None:
+        """Release the encoder and check the file it wrote (cv2.VideoWriter reports no write
+        error: on a full disk the video is silently cut short). The file must be non-empty,
+        open again with cv2.VideoCapture, hold as many frames as were written where the
+        container says, and give its last frame back. Otherwise the temporary file is deleted
+        and OutputError names the video (nothing is written for zero frames either)."""
         if self._writer is not None:
             self._writer.release()
             self._writer = None
         if self.frames == 0:
             self.abort()
             raise OutputError("no frame was written to %s" % self.path)
+        why = _video_short(self._tmp, self.frames) if self._tmp is not None else None
+        if why is not None:
+            self.abort()
+            raise OutputError("video %s came out incomplete (%s): is the disk full? free space or choose another "
+                              "--output-dir, and run again" % (self.path, why))
+
+    def commit(self) -> Path:
+        """Move the finished file into place (after :meth:`finish`)."""
         tmp, self._tmp = self._tmp, None
         if tmp is not None:
-            os.replace(str(tmp), str(self.path))
+            try:
+                os.replace(str(tmp), str(self.path))
+            except OSError as exc:
+                tmp.unlink()
+                raise output_error(self.path, exc) from None
         return self.path
+
+    def close(self) -> Path:
+        """Finish the file, check it and move it into place (see :meth:`finish`)."""
+        self.finish()
+        return self.commit()
 
     def abort(self) -> None:
         """Drop the partial file."""

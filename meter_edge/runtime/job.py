@@ -4,8 +4,9 @@ progress bars it is handed and prints the outcome; a Python user gets the same b
 
 - everything that can be refused is refused before any output (the arguments, then the
   inputs and the outputs, then the model), so an error is the only thing a failed run leaves;
-- every video is opened before the model loads (a corrupt one is refused first), the camera
-  after it (its frames are fresh), and all of them are closed whatever happens;
+- every video is opened before the model loads (a corrupt one is refused first when it is the
+  only input, and is a failed item among others), the camera after it (its frames are fresh),
+  and all of them are closed whatever happens;
 - a new output folder that received nothing is removed again;
 - the exit code: 0 all written, 1 some inputs failed, 2 none written, 130 interrupted (Ctrl-C or
   SIGTERM; not for a camera, which is how a camera run ends).
@@ -75,12 +76,13 @@ class InferOutcome:
     count: int          # inputs planned
     exit_code: int      # 0, 1, 2 or 130 (see the module's docstring)
     interrupted: bool   # stopped by Ctrl-C / SIGTERM (not a camera run's normal end)
+    notes: List[str] = field(default_factory=list)  # the run's notes (e.g. videos in a folder, not read)
 
     def to_dict(self) -> Dict[str, Any]:
         d = self.report.to_dict()
         note = getattr(self.estimator.runner, "provider_note", None)
         d.update({"model": self.estimator.card.summary(self.estimator.model_path), "providers": self.estimator.providers,
-                  "notes": [note] if note else [], "card": self.estimator.card.to_dict(),
+                  "notes": ([note] if note else []) + list(self.notes), "card": self.estimator.card.to_dict(),
                   "exit_code": self.exit_code})
         return d
 
@@ -132,15 +134,36 @@ def check_request(req: InferRequest) -> Tuple[batch.InputPlan, Optional[List[str
     return plan, providers
 
 
+class UnopenedVideo:
+    """A video of a run with other inputs that could not be opened: a failed item, in order."""
+
+    is_camera = False
+    frame_count = None
+
+    def __init__(self, name: str, error: str) -> None:
+        self.name, self.error = name, error
+
+    def close(self) -> None:
+        pass
+
+
 def open_videos(plan: batch.InputPlan, max_frames: Optional[int]) -> List[Any]:
-    """Every video of ``plan`` opened (a corrupt one is refused before any work), with its stem."""
+    """Every video of ``plan`` opened, with its stem. One that cannot be opened is refused before
+    any work when it is the only input (InputError), else it is an :class:`UnopenedVideo`
+    (reported and skipped like an unreadable image)."""
+    from ..errors import InputError
     from .stream import VideoSource
 
     opened = []  # type: List[Any]
     try:
         for src, stem in plan.stream_sources():
             if not isinstance(src, int):  # the camera opens after the model is loaded
-                opened.append((VideoSource(src, max_frames=max_frames), stem))
+                try:
+                    opened.append((VideoSource(src, max_frames=max_frames), stem))
+                except InputError as exc:
+                    if plan.count == 1:
+                        raise
+                    opened.append((UnopenedVideo(str(src), str(exc)), stem))
     except BaseException:
         for video, _ in opened:
             video.close()
@@ -225,7 +248,8 @@ def run_infer(req: InferRequest, notify: Optional[Notify] = None, bar: BarFactor
         for video, _ in sources:
             video.close()
     interrupted = report.stream.interrupted and plan.camera is None  # Ctrl-C is how a camera run ends
-    return InferOutcome(report, estimator, plan.count, 130 if interrupted else report.exit_code(), interrupted)
+    return InferOutcome(report, estimator, plan.count, 130 if interrupted else report.exit_code(), interrupted,
+                        list(plan.notes))
 
 
 def _run(estimator: Any, plan: batch.InputPlan, sources: List[Any], out_dir: Path, opts: batch.OutputOptions,
@@ -247,10 +271,22 @@ def _run(estimator: Any, plan: batch.InputPlan, sources: List[Any], out_dir: Pat
 
                 batch.run_images(estimator, plan.images, out_dir, opts, progress=progress, report=report)
         for video, stem in sources:
+            if report.stream.interrupted:
+                return  # Ctrl-C: what was written stays a prefix of the inputs; the rest is not started
+            if isinstance(video, UnopenedVideo):
+                report.items.append(batch.ItemResult(video.name, False, error=video.error))
+                say("skipped: %s" % video.error)
+                continue
             if video.is_camera:
                 say("recording %s: Ctrl-C stops" % video.name)
+            before = len(report.items)
             with bar(video.frame_count, "%s frames" % Path(video.name).name, False) as shown:
                 batch.run_video(estimator, video, stem, out_dir, opts, progress=lambda i: shown.advance(),
                                 report=report)
-            for note in report.items[-1].notes:
+            if len(report.items) == before:  # interrupted before its first frame: not started
+                continue
+            item = report.items[-1]
+            for note in item.notes:
                 say("note: %s: %s" % (video.name, note))
+            if not item.ok and plan.count > 1:  # a single input's error is the closing line
+                say("skipped: %s" % item.error)

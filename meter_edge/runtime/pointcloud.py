@@ -12,7 +12,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from ..atomic import atomic_path
+from ..atomic import atomic_path, os_errors_named
 from ..cards import DATASETS, ModelCard
 from ..errors import UsageError, shown
 
@@ -28,10 +28,13 @@ class Intrinsics:
     size_wh: Tuple[int, int]
 
     def scaled_to(self, size_wh: Tuple[int, int]) -> "Intrinsics":
-        """The same camera for the image resized to ``size_wh`` (each axis on its own)."""
+        """The same camera for the image resized to ``size_wh`` (each axis on its own). Pixel
+        centres are at integer coordinates, so the image's edges are at -0.5 and W - 0.5, and
+        a resize maps u to (u + 0.5) * s - 0.5: cx' = (cx + 0.5) * sx - 0.5, fx' = fx * sx."""
         sx = float(size_wh[0]) / self.size_wh[0]
         sy = float(size_wh[1]) / self.size_wh[1]
-        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, (int(size_wh[0]), int(size_wh[1])))
+        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
+                          (int(size_wh[0]), int(size_wh[1])))
 
     def as_dict(self) -> Dict[str, float]:
         """{fx, fy, cx, cy} in pixels (the item JSON of ``infer``)."""
@@ -245,7 +248,7 @@ def write_pointcloud(path: Union[str, Path], depth_m: np.ndarray, cam: Intrinsic
     for r0 in range(0, d.shape[0], rows):  # the header comes first and needs the count
         b = d[r0:r0 + rows].astype(np.float32, copy=False)
         n += int(np.count_nonzero(np.isfinite(b) & (b > 0)))
-    with atomic_path(path) as tmp:
+    with atomic_path(path) as tmp, os_errors_named(path):
         with open(str(tmp), "wb") as f:
             f.write(ply_header(n, img is not None, [cam.ply_comment()]))
             for r0 in range(0, d.shape[0], rows):

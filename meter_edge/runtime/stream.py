@@ -8,7 +8,11 @@ Three stages, each on its own thread, in order (one thread per stage keeps frame
 
 The queues hold a few frames (``queue_size``), so memory stays bounded when one stage is slower
 than another and a live camera is never buffered without limit. Per-stage times are measured
-for every frame (decode, preprocess, inference, postprocess, write). Torch-free, Python 3.8.
+for every frame (decode, preprocess, inference, postprocess, write). ``write`` is the sink's
+time, or what the sink itself puts in ``timings["write"]`` (the sinks of :mod:`.batch` time the
+making and writing of the outputs: colour map, encoding, files, not their bookkeeping or the
+progress display), so a run's mean and an item's ``timings_ms`` measure the same thing.
+Torch-free, Python 3.8.
 """
 import queue
 import threading
@@ -19,7 +23,7 @@ from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tupl
 
 import numpy as np
 
-from ..errors import InputError, MeterEdgeError
+from ..errors import InputError, MeterEdgeError, UsageError
 from .io import quiet_opencv
 from .preprocess import cv2
 
@@ -71,6 +75,14 @@ class StreamReport:
                 "mean_ms": {k: round(v, 3) for k, v in self.mean_ms().items()}}
 
 
+def check_camera_index(index: int) -> int:
+    """Refuse a negative camera index (cv2.VideoCapture(-1) crashes OpenCV): UsageError."""
+    if index < 0:
+        raise UsageError("--camera takes a device index, 0 or more (0 for /dev/video0; ls /dev/video* lists them), "
+                         "got %d" % index)
+    return index
+
+
 class VideoSource:
     """Frames (RGB uint8) of a video file or a camera via cv2.VideoCapture.
 
@@ -81,6 +93,8 @@ class VideoSource:
     def __init__(self, source: Union[str, Path, int], max_frames: Optional[int] = None) -> None:
         quiet_opencv()
         self.is_camera = isinstance(source, int)
+        if self.is_camera:
+            check_camera_index(source)
         self.name = "camera %d" % source if self.is_camera else str(source)
         if not self.is_camera:
             p = Path(source)
@@ -107,6 +121,9 @@ class VideoSource:
             self.frame_count = min(self.frame_count, max_frames)
         self.max_frames = max_frames
         self.size_hw = tuple(first.shape[:2])
+        self.frames_read = 0
+        # Set when the file ended before the frames its header counts (a truncated video).
+        self.cut_short = False
 
     def __iter__(self) -> Iterator[SourceItem]:
         n = 0
@@ -117,9 +134,11 @@ class VideoSource:
                 else:
                     ok, frame = self._cap.read()
                     if not ok or frame is None:
+                        self.cut_short = self.frame_count is not None and n < self.frame_count
                         return
-                yield n, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
                 n += 1
+                self.frames_read = n
+                yield n - 1, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
         finally:
             self.close()
 
@@ -157,8 +176,9 @@ def run_stream(estimator: Any, source: Iterable[SourceItem], sink: Sink, *,
     thread) and ``on_error(key, exc)`` for every item the source could not read.
 
     A MeterEdgeError or any other exception in a stage stops the run and is raised here after
-    all threads have ended. Ctrl-C stops reading, lets queued frames finish and returns with
-    ``interrupted`` set (a camera recording is ended this way).
+    all threads have ended. Ctrl-C stops reading and returns with ``interrupted`` set (a camera
+    recording is ended this way): the frames already inferred are written, the one being
+    inferred and those queued behind it are not, so the sink has seen a prefix of the source.
     """
     if queue_size < 1:
         raise ValueError("queue_size must be at least 1")
@@ -219,7 +239,7 @@ def run_stream(estimator: Any, source: Iterable[SourceItem], sink: Sink, *,
                 t1 = time.perf_counter()
                 timings["postprocess"] = (t1 - t0) * 1e3
                 sink(key, image, depth, timings)
-                timings["write"] = (time.perf_counter() - t1) * 1e3
+                timings.setdefault("write", (time.perf_counter() - t1) * 1e3)  # unless the sink measured it
                 for s in STAGES:
                     report.stage_ms[s].append(timings.get(s, 0.0))
                 report.frames += 1
@@ -238,6 +258,8 @@ def run_stream(estimator: Any, source: Iterable[SourceItem], sink: Sink, *,
                 item = _get(q_in, stop)
                 if item is _END:
                     break
+                if report.interrupted:
+                    continue  # after Ctrl-C: drained (the reader can end), never written
                 key, image, x, timings = item
                 raw = None
                 if x is not None:
@@ -247,8 +269,12 @@ def run_stream(estimator: Any, source: Iterable[SourceItem], sink: Sink, *,
                 if not _put(q_out, (key, image, raw, timings), stop):
                     break
             except KeyboardInterrupt:
+                # The item in hand may be lost (the interrupt can land anywhere in this loop), so
+                # nothing after it is written either: what was written stays a contiguous prefix
+                # of the source (no gap in a video, no missing image in the middle). Items
+                # already handed to the writer finish; the reader ends after its current one.
                 report.interrupted = True
-                no_more.set()  # the reader ends after its current frame; queued frames finish
+                no_more.set()
     except BaseException as exc:
         errors.append(exc)
         stop.set()
