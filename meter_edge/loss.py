@@ -8,9 +8,10 @@
               value range L = the depth cap in the training unit (1000 for NYU in cm)
 
 Every mean is over all pixels of the batch (SSIM's over its windows). Defaults
-(:func:`default_loss_weights`): lambda1 = 0.5; lambda2 = lambda3 = 1, 10, 100 for a training unit
-of metres, decimetres, centimetres (1000 for millimetres, by the same rule). The paper's equation 1
-writes lambda1 as a factor; the release divides by it, and so do we. The paper's equation 3 writes
+(:func:`default_loss_weights`, torch-free in :mod:`meter_edge.loss_weights`): lambda1 = 0.5;
+lambda2 = lambda3 = 1, 10, 100 for a training unit of metres, decimetres, centimetres (1000 for
+millimetres, by the same rule). The paper's equation 1 writes lambda1 as a factor; the release
+divides by it, and so do we. The paper's equation 3 writes
 L_grad as the gradient of the error, nabla_x|y - y_hat| + nabla_y|y - y_hat|; the release computes
 the error of the gradients, |nabla y_hat - nabla y| per axis, and so do we (the formula above).
 
@@ -32,7 +33,6 @@ Two deliberate differences from the release, both only at the borders or holes:
     Gaussian weights. Deeper inside a hole no term gives gradient. Without a mask the loss is
     the release's formula.
 """
-from dataclasses import dataclass
 from typing import Dict, Optional
 
 import torch
@@ -40,27 +40,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .errors import UsageError
-
-# lambda2 = lambda3 per training unit (the paper: 1, 10, 100 for m, dm, cm).
-STRUCTURE_WEIGHT_PER_UNIT = {"m": 1.0, "dm": 10.0, "cm": 100.0, "mm": 1000.0}
-
-
-@dataclass(frozen=True)
-class LossWeights:
-    """lambda1 divides the gradient term; lambda2, lambda3 multiply the normal and SSIM terms."""
-
-    lambda1: float = 0.5
-    lambda2: float = 100.0
-    lambda3: float = 100.0
-
-
-def default_loss_weights(unit: str) -> LossWeights:
-    """The paper's weights for a training unit ("m", "dm", "cm", "mm"); UsageError otherwise."""
-    if unit not in STRUCTURE_WEIGHT_PER_UNIT:
-        raise UsageError("no default loss weights for unit %r: use one of %s"
-                         % (unit, ", ".join(STRUCTURE_WEIGHT_PER_UNIT)))
-    w = STRUCTURE_WEIGHT_PER_UNIT[unit]
-    return LossWeights(0.5, w, w)
+from .loss_weights import STRUCTURE_WEIGHT_PER_UNIT, LossWeights, default_loss_weights  # noqa: F401 (re-exported)
 
 
 def gaussian_window(size: int = 11, sigma: float = 1.5, dtype: torch.dtype = torch.float32) -> torch.Tensor:
