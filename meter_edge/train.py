@@ -11,7 +11,8 @@ Data path, per sample:
     card's input size, per-image standardization for the NYU card, x/255 for KITTI);
   - target: depth in the card's unit (cm for NYU, dm for KITTI) at the model's output
     resolution (1/4 of the input). The ground truth is reduced with a *masked area* resize:
-    each output cell is the mean of the valid (> 0, <= cap) ground-truth pixels it covers, and
+    each output cell is the mean of the valid ground-truth pixels it covers (depth in
+    (min_depth_m, depth_cap_m] of the card, the pixels evaluation counts), and
     is invalid when it covers none. Area keeps the average depth of a cell (nearest would pick
     one noisy pixel); masking keeps holes from dragging depths toward 0. Invalid cells are
     excluded from the loss (see :class:`meter_edge.loss.BalancedLoss`'s ``mask``).
@@ -23,21 +24,24 @@ temporary file and ``os.replace`` and never replaced by a worse epoch, with its 
 trained for, and the checkpoint's sha256) in ``<output>.card.json``. ``<output>.resume``
 holds model + optimizer + scheduler + epoch + variant and, under "run", what defines the run (the
 card's dataset, input size, normalization, unit and cap; batch, lr schedule, optimizer, seed,
-validation split, augmentation, loss weights) for ``resume=True``: a resume takes every such option
-it leaves out (None) from there and refuses one given with another value (see
-:func:`resolve_config`); ``<output>.log.jsonl`` gets one JSON object per event.
+validation split or set, augmentation, loss weights; a custom log) for ``resume=True``: a resume
+takes every such option it leaves out (None) from there and refuses one given with another value
+(see :func:`resolve_config`; the log may move); ``<output>.log.jsonl`` gets one JSON object per
+event. A new run writes its log under a temporary name until its first checkpoint, so one that
+fails before it leaves an earlier run's files (``overwrite``) as they were.
 
 Distributed: under ``torchrun`` (WORLD_SIZE > 1) training runs as DDP (gloo on CPU, NCCL on
 CUDA) with a DistributedSampler; ``batch_size`` is the global batch, split evenly across
 processes; rank 0 validates, saves and logs.
 """
+import contextlib
 import json
 import math
 import os
 import time
 from dataclasses import asdict, astuple, dataclass, field, replace
 from pathlib import Path
-from typing import IO, Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
+from typing import IO, Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -45,12 +49,12 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from ._version import __version__
-from .atomic import atomic_path, check_output_file, write_text_atomic
+from .atomic import atomic_path, check_output_file, temp_path_for, write_text_atomic
 from .augment import NO_AUGMENT, AugmentConfig, augment, make_rng
-from .cards import ModelCard, checkpoint_card_path, get_dataset, official_card
+from .cards import ModelCard, card_for_weights, checkpoint_card_path, get_dataset, official_card, weights_have_card
 from .checkpoints import load_checkpoint, load_safely, load_weights_into
 from .datasets import DepthDataset, get_format, open_dataset
-from .errors import CheckpointError, OutputError, UsageError
+from .errors import CheckpointError, DataError, MeterEdgeError, OutputError, UsageError
 from .evaluate import TorchPredictor, evaluate
 from .loss import BalancedLoss, LossWeights, default_loss_weights
 from .metrics import crop_mask
@@ -78,6 +82,17 @@ OPTION_NAMES = {"dataset": "--dataset", "input_size": "--input-size", "batch_siz
                 "lr_step_epochs": "--lr-step", "seed": "--seed", "val_fraction": "--val-fraction"}
 LOSS_TERMS = ("loss", "depth", "grad", "norm", "ssim")
 StepCallback = Callable[[Dict[str, Any]], None]
+NoteCallback = Callable[[str], None]
+
+
+class RankStoppedError(MeterEdgeError):
+    """A rank > 0 whose collective op failed because rank 0 stopped (rank 0 reports the cause)."""
+
+    exit_code = 1
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`train`; ``str()`` says what was kept and how to continue."""
 
 
 @dataclass
@@ -86,12 +101,16 @@ class TrainConfig:
     in a new run and the stored value of the run being resumed with ``resume`` (see
     :func:`resolve_config`, which fills them in).
 
-    dataset: the card ("nyu": standardized input, cm; "kitti": x/255, dm); default from the
-    format (kitti for "kitti", nyu otherwise). val_data/val_format: a separate validation set;
+    dataset: the card ("nyu": standardized input, cm; "kitti": x/255, dm); default the card of
+    ``weights`` where they have one (an official checkpoint, or one `meter-edge train` wrote a card
+    for), else from the format (kitti for "kitti", nyu otherwise); one that differs from the
+    weights' card is allowed (transfer learning) and noted. input_size: default the weights'
+    card's, else the card's. val_data/val_format: a separate validation set;
     otherwise ``val_fraction`` of the data is held out (None: 0.1; 0: validate on the training
     pairs, unaugmented). batch_size is global (split across DDP processes). resume continues the
-    run in ``<output>.resume`` (a field given with a value other than that run's is refused);
-    overwrite starts over, replacing output, resume file and log.
+    run in ``<output>.resume`` (a field given with a value other than that run's is refused; the
+    validation set and the log default to the run's); overwrite starts over, replacing output,
+    resume file and log at the new run's first checkpoint.
     """
 
     data: str
@@ -137,6 +156,7 @@ class TrainResult:
     history: List[Dict[str, Any]]
     card: Optional[ModelCard] = None  # the card the model was trained for (input size, unit)
     rank: int = 0                     # DDP rank of this process; only rank 0 validates and saves
+    notes: List[str] = field(default_factory=list)  # what the run noted at its start (also in the log)
 
 
 def resume_path_for(output: Union[str, Path]) -> Path:
@@ -144,15 +164,33 @@ def resume_path_for(output: Union[str, Path]) -> Path:
     return p.with_name(p.name + ".resume")
 
 
-def default_output(variant: str, dataset: Optional[str], fmt: str) -> Path:
+def default_output(variant: str, dataset: Optional[str], fmt: str, weights: Optional[str] = None) -> Path:
     """``meter_<variant>_<dataset>.pt`` in the working folder: the dataset (card) given, else the
-    data format's (kitti for "kitti", nyu for the others), as :func:`train` takes it."""
-    return Path("meter_%s_%s.pt" % (variant, dataset or get_format(fmt).reader.dataset))
+    card of ``weights`` (where they have one), else the data format's (kitti for "kitti", nyu for
+    the others), as :func:`train` takes it."""
+    own = weights_card(weights, variant) if weights else None
+    return Path("meter_%s_%s.pt" % (variant, dataset or (own.dataset if own else get_format(fmt).reader.dataset)))
+
+
+def weights_card(weights: Optional[str], variant: Optional[str] = None) -> Optional[ModelCard]:
+    """The card ``weights`` carry (:func:`cards.card_for_weights`: an official checkpoint's, or the
+    one `meter-edge train` wrote beside a checkpoint), None for none or weights without a card.
+    Raises CheckpointError for a path that is not there, UsageError for one of another variant."""
+    if not weights or not weights_have_card(weights):
+        return None
+    return card_for_weights(weights, variant=variant)
 
 
 def log_path_for(output: Union[str, Path]) -> Path:
     p = Path(output)
     return p.with_name(p.name + ".log.jsonl")
+
+
+def valid_depth_units(depth_m: np.ndarray, card: ModelCard) -> np.ndarray:
+    """Depth in metres -> the card's unit, 0 (invalid) outside (min_depth_m, depth_cap_m]: the
+    pixels :func:`meter_edge.evaluate.evaluate` counts are the ones training learns from."""
+    ok = (depth_m > card.min_depth_m) & (depth_m <= card.depth_cap_m)  # as metrics.valid_mask
+    return np.where(ok, depth_m / np.float32(card.metres_per_unit), 0).astype(np.float32)
 
 
 def masked_area_resize(depth: np.ndarray, size_hw: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
@@ -192,15 +230,15 @@ class TrainingSet(Dataset):
 
     def __getitem__(self, i: int):
         sample = self.data[self.indices[i]]
-        unit = self.card.metres_per_unit
-        cap_units = self.card.depth_cap_m / unit
-        depth = sample.depth_m / np.float32(unit)
-        depth = np.where(depth <= cap_units, depth, 0).astype(np.float32)
+        depth = valid_depth_units(sample.depth_m, self.card)
         if self.augment_config is not None and self.augment_config != NO_AUGMENT:
             rgb, depth, _ = augment(sample.rgb.astype(np.float32) / np.float32(255.0), depth,
                                     make_rng(self.seed, self.epoch, self.indices[i]), self.augment_config)
             x = preprocess(rgb, self.card)[0]
-            depth = np.where(depth <= cap_units, depth, 0).astype(np.float32)
+            # After the D shift, the same (min, cap] in the card's unit.
+            ok = (depth > np.float32(self.card.min_depth_m / self.card.metres_per_unit)) & \
+                (depth <= np.float32(self.card.depth_cap_units))
+            depth = np.where(ok, depth, 0).astype(np.float32)
         else:
             x = preprocess(sample.rgb, self.card)[0]  # uint8: exactly the inference recipe
         target, mask = masked_area_resize(depth, self.out_hw)
@@ -346,8 +384,11 @@ class _Progress:
     best_metric: float
     best_epoch: int
     history: List[Dict[str, Any]] = field(default_factory=list)
-    saved: bool = False  # a resume file written: a failed new run keeps its log from then on
+    saved_epoch: int = 0  # the last epoch in the resume file (0: none)
     log: Optional[IO[str]] = None
+    # A new run's log until its first checkpoint: a temporary file beside the log, renamed onto it
+    # then (None once renamed, and on resume, which appends to the log).
+    log_tmp: Optional[Path] = None
 
 
 @dataclass
@@ -359,48 +400,60 @@ class _RunContext:
     card: ModelCard
     output: Path
     resume_file: Path
+    log_file: Path
     procs: _Procs
     val_data: DepthDataset
     val_crop: str
+    notes: List[str] = field(default_factory=list)
 
 
 def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
-          on_epoch: Optional[StepCallback] = None) -> TrainResult:
+          on_epoch: Optional[StepCallback] = None, on_note: Optional[NoteCallback] = None) -> TrainResult:
     """Train METER-``cfg.variant`` on ``cfg.data`` and keep the best checkpoint at ``cfg.output``.
 
     ``on_step`` / ``on_epoch`` (rank 0 only) receive dicts with the running loss terms / the
-    epoch record (also written to the JSON-lines log). Every argument and the data are checked
+    epoch record (also written to the JSON-lines log); ``on_note`` (rank 0) each note of the run
+    at its start (a --dataset other than the weights' card, a single pair validating on itself, a
+    resume whose best checkpoint is missing; also in the log's start record and
+    ``TrainResult.notes``). Every argument and the data are checked
     before the first step. Raises UsageError (bad options, batch larger than the data, CUDA
     missing; on resume, an option given with another value than the run being resumed, see
-    :func:`resolve_config`), DataError (data folder missing, no pairs, sizes or dtypes wrong),
-    CheckpointError (bad --weights, resume file missing or of another variant), OutputError
-    (output, resume file or log exists without overwrite/resume, is a folder, or its folder is
-    missing or not writable: all checked, like the resume file's settings, before the data is
-    opened). A new run that fails before its first
-    checkpoint removes the log it started.
+    :func:`resolve_config`), DataError (data folder missing, no pairs, sizes or dtypes wrong, no
+    valid depth in the pair read first), CheckpointError (bad --weights, resume file missing or of
+    another variant), OutputError (output, resume file or log exists without overwrite/resume, is
+    a folder, or its folder is missing or not writable: all checked, like the resume file's
+    settings, before the data is opened), TrainingInterrupted (Ctrl-C: its message says how to
+    continue), RankStoppedError (under torchrun, on a rank > 0 when rank 0 failed). A new run
+    writes its log under a temporary name until its first checkpoint: one that fails before it
+    leaves no file, and an earlier run's files (--overwrite) as they were.
     """
     _check_config(cfg)
     variant = get_variant(cfg.variant).name
     fmt = get_format(cfg.format)
     # Every output path before any work: a refused path never costs a training run, and no log is
     # started for a run that cannot save.
-    output, resume_file, log_file = _check_outputs(cfg)
+    output, resume_file = _check_outputs(cfg)
     # The run being resumed, before the data: an option that contradicts it costs nothing.
     cfg, state, run = _resolve_resume(cfg, variant, resume_file)
+    log_file = _check_log(cfg, output, resume_file)  # a resume's default: the run's log
     data = open_dataset(cfg.data, fmt.name, **cfg.dataset_options)
-    card = _card_for(cfg, variant, data, state, run)
-    train_idx, val_data = _split_data(cfg, data, fmt.name)
+    card, notes = _card_for(cfg, variant, data, state, run)
+    train_idx, val_data = _split_data(cfg, data, fmt.name, card, notes)
     procs = _start_processes(cfg)
     progress = None  # type: Optional[_Progress]
     try:  # from here on, every exit destroys the process group (finally)
         fit = _build_model(cfg, variant, card, procs.device)
-        progress = _restore(fit, state)
-        fit.net = _distribute(fit.model, procs)
+        progress = _restore(fit, state, output, notes)
+        with _collective(procs):  # DDP broadcasts rank 0's parameters
+            fit.net = _distribute(fit.model, procs)
         feed = _make_loader(cfg, data, train_idx, card, procs)
-        ctx = _RunContext(cfg, variant, card, output, resume_file, procs, val_data, _validation_crop(cfg, val_data))
+        ctx = _RunContext(cfg, variant, card, output, resume_file, log_file, procs, val_data,
+                          _validation_crop(cfg, val_data), notes)
         if procs.is_main:
-            progress.log = _open_log(log_file, cfg.resume)
+            progress.log, progress.log_tmp = _open_log(log_file, cfg.resume)
             _log(progress.log, _start_record(ctx, len(train_idx), progress.start_epoch, fit.loss_weights))
+            for note in notes if on_note is not None else ():
+                on_note(note)
         for epoch in range(progress.start_epoch, cfg.epochs + 1):
             t0 = time.perf_counter()
             trained = _train_epoch(ctx, fit, feed, epoch, on_step)
@@ -409,17 +462,18 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
                 if on_epoch is not None:
                     on_epoch(record)
             if procs.distributed:
-                dist.barrier()
+                with _collective(procs):
+                    dist.barrier()
         if procs.is_main:
             _log(progress.log, {"event": "end", "best_epoch": progress.best_epoch, "best_rmse_m": progress.best_metric,
                                 "output": str(output), "resume": str(resume_file)})
+    except KeyboardInterrupt:
+        _drop_temporary_log(progress)
+        saved = progress.saved_epoch if progress is not None else (int(state["epoch"]) if state else 0)
+        raise _interrupted(cfg, resume_file, saved) from None
     except BaseException:
         # A new run that fails before its first checkpoint leaves nothing behind, not even a log.
-        if progress is not None and progress.log is not None and not cfg.resume and not progress.saved:
-            progress.log.close()
-            progress.log = None
-            if log_file.is_file():
-                log_file.unlink()
+        _drop_temporary_log(progress)
         raise
     finally:
         if progress is not None and progress.log is not None:
@@ -427,7 +481,42 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
         if procs.distributed and dist.is_initialized():
             dist.destroy_process_group()
     return TrainResult(output, resume_file, log_file, progress.best_epoch, progress.best_metric,
-                       len(progress.history), progress.history, card, procs.rank)
+                       len(progress.history), progress.history, card, procs.rank, notes)
+
+
+def _drop_temporary_log(progress: Optional[_Progress]) -> None:
+    """Close and delete a new run's log that has not reached its first checkpoint."""
+    if progress is None or progress.log_tmp is None:
+        return
+    if progress.log is not None:
+        progress.log.close()
+        progress.log = None
+    if progress.log_tmp.is_file():
+        progress.log_tmp.unlink()
+    progress.log_tmp = None
+
+
+def _interrupted(cfg: TrainConfig, resume_file: Path, saved_epoch: int) -> TrainingInterrupted:
+    """The Ctrl-C message: what was kept, and how to continue."""
+    if saved_epoch <= 0:
+        return TrainingInterrupted("interrupted before the first epoch was saved: nothing of this run was kept; "
+                                   "run the command again")
+    return TrainingInterrupted("interrupted after epoch %d of %d (saved in %s): continue with the same command and "
+                               "--resume, from epoch %d" % (saved_epoch, cfg.epochs, resume_file, saved_epoch + 1))
+
+
+@contextlib.contextmanager
+def _collective(procs: _Procs) -> Iterator[None]:
+    """Around the collective ops (DDP's parameter broadcast and gradient all-reduce, all_reduce,
+    barrier): on a rank > 0 their error once rank 0 has stopped (gloo's "connection closed by
+    peer") becomes one line, RankStoppedError; rank 0 reports the cause. Rank 0, a single process
+    and out-of-memory errors raise as they are."""
+    try:
+        yield
+    except RuntimeError as exc:  # torch.distributed.DistBackendError is one
+        if procs.is_main or not procs.distributed or isinstance(exc, torch.cuda.OutOfMemoryError):
+            raise
+        raise RankStoppedError("rank %d stopped: rank 0 failed (see its error)" % procs.rank) from None
 
 
 def _resolve_resume(cfg: TrainConfig, variant: str, resume_file: Path
@@ -443,21 +532,38 @@ def _resolve_resume(cfg: TrainConfig, variant: str, resume_file: Path
 
 
 def _card_for(cfg: TrainConfig, variant: str, data: DepthDataset, state: Optional[Dict[str, Any]],
-              run: Optional[Dict[str, Any]]) -> ModelCard:
-    """The card the run trains for, checked against the run being resumed."""
-    dataset_name = cfg.dataset or data.dataset
-    card = official_card(variant, get_dataset(dataset_name).name) if variant != "test" else \
-        _test_card(dataset_name)
-    if cfg.input_size is not None:
-        card = card.with_overrides(input_size=parse_input_size(cfg.input_size))
+              run: Optional[Dict[str, Any]]) -> Tuple[ModelCard, List[str]]:
+    """The card the run trains for, checked against the run being resumed, and its notes.
+
+    The dataset (card) is --dataset, else the --weights' own card's (:func:`weights_card`), else
+    the data format's; the input size --input-size, else the weights' card's, else the card's. A
+    --dataset other than the weights' card is transfer learning: allowed, with a note saying what
+    changes (the input normalization and the output unit)."""
+    own = weights_card(cfg.weights, variant)
+    dataset_name = get_dataset(cfg.dataset or (own.dataset if own is not None else data.dataset)).name
+    card = official_card(variant, dataset_name) if variant != "test" else _test_card(dataset_name)
+    size = cfg.input_size if cfg.input_size is not None else (own.input_size if own is not None else None)
+    if size is not None:
+        card = card.with_overrides(input_size=parse_input_size(size))
     card = card.with_overrides(checkpoint=str(cfg.output))
     if run is not None:
         _check_card(card, run, state)
-    return card
+    notes = []  # type: List[str]
+    if own is not None and own.dataset != card.dataset:
+        notes.append("--weights %s were trained for the %s card; --dataset %s trains them for the %s card: input "
+                     "normalization %s -> %s, output unit %s -> %s%s"
+                     % (cfg.weights, own.dataset, card.dataset, card.dataset, own.normalization,
+                        card.normalization, own.output_unit, card.output_unit,
+                        "" if cfg.input_size is not None else
+                        " (input size %s, the weights'; --input-size to change it)"
+                        % "x".join(str(v) for v in card.input_size)))
+    return card, notes
 
 
-def _split_data(cfg: TrainConfig, data: DepthDataset, fmt_name: str) -> Tuple[List[int], DepthDataset]:
-    """(the training pairs' indices into ``data``, the validation set), one pair of each read."""
+def _split_data(cfg: TrainConfig, data: DepthDataset, fmt_name: str, card: ModelCard,
+                notes: List[str]) -> Tuple[List[int], DepthDataset]:
+    """(the training pairs' indices into ``data``, the validation set), one pair of each read and
+    checked for valid depth; a single pair that validates on itself is noted in ``notes``."""
     if cfg.val_data is not None:
         val_fmt = get_format(cfg.val_format or cfg.format).name
         val_data = open_dataset(cfg.val_data, val_fmt, **(cfg.dataset_options if val_fmt == fmt_name else {}))
@@ -466,13 +572,35 @@ def _split_data(cfg: TrainConfig, data: DepthDataset, fmt_name: str) -> Tuple[Li
         fraction = DEFAULT_VAL_FRACTION if cfg.val_fraction is None else cfg.val_fraction
         train_idx, val_idx = _split(len(data), fraction, cfg.seed)
         val_data = data if val_idx == train_idx else _Subset(data, val_idx)
+        if len(data) == 1 and fraction > 0:
+            notes.append("%s has a single pair: it validates on that training pair (pass --val-data for a separate "
+                         "validation set)" % cfg.data)
     if cfg.batch_size > len(train_idx):
         raise UsageError("batch size %d is larger than the %d training pairs in %s: pass --batch-size %d or less"
                          % (cfg.batch_size, len(train_idx), cfg.data, len(train_idx)))
-    # Read one pair of each set now, so a malformed file fails before any training.
-    data[train_idx[0]]
-    val_data[0]
+    # Read one pair of each set now, so a malformed file, or depth in another scale, fails before any training.
+    _check_valid_depth(data, train_idx[0], card)
+    _check_valid_depth(val_data, 0, card)
     return train_idx, val_data
+
+
+def _check_valid_depth(data: DepthDataset, index: int, card: ModelCard) -> None:
+    """Read pair ``index`` and refuse it (DataError naming its depth file) when no pixel of its
+    depth is valid for ``card`` (in (min_depth_m, depth_cap_m], as evaluation counts them): a whole
+    epoch would train on nothing."""
+    sample = data[index]
+    if valid_depth_units(sample.depth_m, card).any():
+        return
+    base, j = (data.base, data.idx[index]) if isinstance(data, _Subset) else (data, index)
+    depth_file = base.load_pair(base.pairs[j])[3]
+    d = sample.depth_m[sample.depth_m > 0]
+    if d.size == 0:
+        raise DataError("depth %s is 0 everywhere (no depth): check the depth files" % depth_file)
+    scale = getattr(base, "depth_scale", None)
+    raise DataError("depth %s has no valid pixel for the %s card (%g to %g m; valid: above %g m, up to %g m): %s"
+                    % (depth_file, card.dataset, float(d.min()), float(d.max()), card.min_depth_m, card.depth_cap_m,
+                       "check --depth-scale, the stored value per metre (now %g)" % scale if scale is not None
+                       else "check the depth files"))
 
 
 def _start_processes(cfg: TrainConfig) -> _Procs:
@@ -505,15 +633,23 @@ def _build_model(cfg: TrainConfig, variant: str, card: ModelCard, device: torch.
     return _Fit(model, model, weights, loss_fn, optimizer, scheduler)
 
 
-def _restore(fit: _Fit, state: Optional[Dict[str, Any]]) -> _Progress:
-    """Where the run starts: epoch 1 in a new run, else after the resume file's epoch, with its state loaded."""
+def _restore(fit: _Fit, state: Optional[Dict[str, Any]], output: Path, notes: List[str]) -> _Progress:
+    """Where the run starts: epoch 1 in a new run, else after the resume file's epoch, with its
+    state loaded. A resume whose best checkpoint (``output``) is gone starts the best over, so
+    that its next epoch is saved (with its card), and says so in ``notes``."""
     if state is None:
         return _Progress(start_epoch=1, best_metric=math.inf, best_epoch=0)
     fit.model.load_state_dict(state["model"], strict=True)
     fit.optimizer.load_state_dict(state["optimizer"])
     fit.scheduler.load_state_dict(state["scheduler"])
-    return _Progress(start_epoch=int(state["epoch"]) + 1, best_metric=float(state.get("best_metric", math.inf)),
-                     best_epoch=int(state.get("best_epoch", 0)))
+    epoch = int(state["epoch"])
+    progress = _Progress(start_epoch=epoch + 1, best_metric=float(state.get("best_metric", math.inf)),
+                         best_epoch=int(state.get("best_epoch", 0)), saved_epoch=epoch)
+    if not output.is_file():
+        notes.append("the best checkpoint %s (epoch %d) is missing: epoch %d is saved as the best, with its card"
+                     % (output, progress.best_epoch, epoch + 1))
+        progress.best_metric, progress.best_epoch = math.inf, 0
+    return progress
 
 
 def _distribute(model: torch.nn.Module, procs: _Procs) -> torch.nn.Module:
@@ -544,10 +680,15 @@ def _validation_crop(cfg: TrainConfig, val_data: DepthDataset) -> str:
     return cfg.val_crop if cfg.val_crop is not None else (val_data.default_crop or "none")
 
 
-def _open_log(log_file: Path, resume: bool) -> IO[str]:
-    """The log, opened to append on resume, else new."""
+def _open_log(log_file: Path, resume: bool) -> Tuple[IO[str], Optional[Path]]:
+    """(the log open for writing, its temporary name or None). On resume the log is appended to;
+    a new run writes a temporary file beside it (:func:`atomic.temp_path_for`), renamed onto it at
+    the first checkpoint (:func:`_finish_epoch`), so that until then an earlier run's log stays."""
     try:
-        return open(str(log_file), "a" if resume else "w")
+        if resume:
+            return open(str(log_file), "a"), None
+        tmp = temp_path_for(log_file)
+        return open(str(tmp), "w"), tmp
     except OSError as exc:
         raise OutputError("cannot write the log %s (%s): choose another --log"
                           % (log_file, exc.strerror or exc)) from None
@@ -558,7 +699,7 @@ def _start_record(ctx: _RunContext, train_pairs: int, start_epoch: int, loss_wei
     return {"event": "start", "time": time.time(), "variant": ctx.variant, "card": ctx.card.to_dict(),
             "train_pairs": train_pairs, "val_pairs": len(ctx.val_data), "world_size": ctx.procs.world,
             "start_epoch": start_epoch, "config": _config_dict(ctx.cfg),
-            "loss_weights": asdict(loss_weights), "meter_edge_version": __version__}
+            "loss_weights": asdict(loss_weights), "notes": list(ctx.notes), "meter_edge_version": __version__}
 
 
 def _train_epoch(ctx: _RunContext, fit: _Fit, feed: _Feed, epoch: int,
@@ -577,13 +718,16 @@ def _train_epoch(ctx: _RunContext, fit: _Fit, feed: _Feed, epoch: int,
     sums = torch.zeros(len(LOSS_TERMS) + 1, dtype=torch.float64)
     for step, (x, y, m) in enumerate(feed.loader, 1):
         x, y, m = x.to(device, non_blocking=True), y.to(device, non_blocking=True), m.to(device)
-        terms = fit.loss_fn(fit.net(x), y, m)
+        with _collective(procs):  # DDP's forward may broadcast buffers
+            terms = fit.loss_fn(fit.net(x), y, m)
+        lr = fit.optimizer.param_groups[0]["lr"]
         if not torch.isfinite(terms["loss"]):
             # Stop before the optimizer spreads NaNs; the best checkpoint so far stays intact.
-            raise UsageError("training diverged at epoch %d, step %d (loss %s): lower --lr (now %g)"
-                             % (epoch, step, float(terms["loss"].detach()), cfg.lr))
+            raise UsageError("training diverged at epoch %d, step %d (loss %s at lr %g): lower --lr (now %g)"
+                             % (epoch, step, float(terms["loss"].detach()), lr, cfg.lr))
         fit.optimizer.zero_grad(set_to_none=True)
-        terms["loss"].backward()
+        with _collective(procs):  # DDP all-reduces the gradients
+            terms["loss"].backward()
         fit.optimizer.step()
         b = x.shape[0]
         sums[:-1] += torch.tensor([float(terms[k].detach()) * b for k in LOSS_TERMS], dtype=torch.float64)
@@ -592,7 +736,8 @@ def _train_epoch(ctx: _RunContext, fit: _Fit, feed: _Feed, epoch: int,
             on_step({"epoch": epoch, "epochs": cfg.epochs, "step": step, "steps": steps,
                      **{k: float(terms[k].detach()) for k in LOSS_TERMS}})
     if procs.distributed:
-        dist.all_reduce(sums)
+        with _collective(procs):
+            dist.all_reduce(sums)
     lr = fit.optimizer.param_groups[0]["lr"]
     fit.scheduler.step()
     return {"lr": lr, "train": {k: float(sums[i] / sums[-1]) for i, k in enumerate(LOSS_TERMS)},
@@ -611,7 +756,10 @@ def _finish_epoch(ctx: _RunContext, fit: _Fit, progress: _Progress, epoch: int, 
         progress.best_metric, progress.best_epoch = metric, epoch
         _save_best(fit.model, card, ctx.output)
     _save_resume(ctx, fit, progress, epoch)
-    progress.saved = True
+    progress.saved_epoch = epoch
+    if progress.log_tmp is not None:  # the first checkpoint of a new run: its log takes the log's name
+        os.replace(str(progress.log_tmp), str(ctx.log_file))
+        progress.log_tmp = None
     record = {"event": "epoch", "epoch": epoch, **trained,
               "val": {k: report.mean[k] for k in ("rmse_m", "rel", "delta1", "delta2", "delta3",
                                                    "rmse_log", "log10")},
@@ -655,7 +803,16 @@ def run_record(cfg: TrainConfig, card: ModelCard, loss_weights: LossWeights) -> 
     rec.update({name: getattr(card, name) for name in CARD_RUN_FIELDS})
     scale = cfg.dataset_options.get("depth_scale")
     rec.update(format=get_format(cfg.format).name, depth_scale=float(scale) if scale is not None else None)
+    # The validation set (its RMSE picks the best epoch, so a resume may not change it) and a --log
+    # other than OUTPUT.log.jsonl (a resume continues it); None: a held-out split, the default log.
+    rec.update(val_data=_resolved(cfg.val_data),
+               val_format=get_format(cfg.val_format or cfg.format).name if cfg.val_data is not None else None,
+               log=_resolved(cfg.log))
     return rec
+
+
+def _resolved(path: Optional[str]) -> Optional[str]:
+    return str(Path(path).expanduser().resolve()) if path is not None else None
 
 
 def stored_run(state: Dict[str, Any]) -> Dict[str, Any]:
@@ -686,8 +843,13 @@ def resolve_config(cfg: TrainConfig, run: Optional[Dict[str, Any]] = None) -> Tr
     """``cfg`` with its None fields filled in: from ``run`` (the :func:`stored_run` of the run being
     resumed) where it holds the field, else the paper's recipe (dataset and input size stay None
     when neither says: the data's and the card's). A field given with a value other than the
-    stored one raises UsageError naming the option, both values and what to do."""
+    stored one raises UsageError naming the option, both values and what to do. The validation
+    set (--val-data, --val-format) and a custom --log default to the run's too; the validation set
+    may not change, the log may."""
     run = run or {}
+    cfg = _resume_validation_set(cfg, run)
+    if cfg.log is None and run.get("log") is not None:
+        cfg = replace(cfg, log=run["log"])
     new = {}  # type: Dict[str, Any]
     for name in RUN_FIELDS:
         given = getattr(cfg, name)
@@ -717,6 +879,29 @@ def resolve_config(cfg: TrainConfig, run: Optional[Dict[str, Any]] = None) -> Tr
             raise UsageError("--depth-scale %g differs from the run being resumed (%s): drop --depth-scale, or start "
                              "a new run with another --output" % (float(given), run["depth_scale"] or "the format's default"))
     return replace(cfg, **new)
+
+
+def _resume_validation_set(cfg: TrainConfig, run: Dict[str, Any]) -> TrainConfig:
+    """``cfg`` with the separate validation set of the run being resumed (its path and format),
+    which it may leave out and not change: the best epoch is the lowest RMSE on it."""
+    stored = run.get("val_data")
+    if stored is None:  # a held-out split (checked with val_fraction), or a file from before it was stored
+        return cfg
+    if cfg.val_data is None:
+        if cfg.val_fraction is not None:
+            raise UsageError("--val-fraction %g differs from the run being resumed (it validated on --val-data %s): "
+                             "drop --val-fraction, or start a new run with another --output"
+                             % (cfg.val_fraction, stored))
+        return replace(cfg, val_data=stored, val_format=cfg.val_format or run.get("val_format"))
+    if _resolved(cfg.val_data) != stored:
+        raise UsageError("--val-data %s differs from the run being resumed (%s): drop --val-data, or start a new run "
+                         "with another --output" % (_resolved(cfg.val_data), stored))
+    if cfg.val_format is None:
+        return replace(cfg, val_format=run.get("val_format"))
+    if run.get("val_format") is not None and get_format(cfg.val_format).name != run["val_format"]:
+        raise UsageError("--val-format %s differs from the run being resumed (%s): drop --val-format, or start a new "
+                         "run with another --output" % (get_format(cfg.val_format).name, run["val_format"]))
+    return cfg
 
 
 def _check_validation(cfg: TrainConfig, stored: Optional[float]) -> None:
@@ -793,17 +978,12 @@ def _show(name: str, value: Any) -> str:
     return str(value)
 
 
-def _check_outputs(cfg: TrainConfig) -> Tuple[Path, Path, Path]:
-    """(output, resume file, log) of ``cfg``, refused before any work (OutputError, CheckpointError,
-    UsageError) when one cannot be written: a folder, a missing or unwritable folder, an existing
-    run without --resume/--overwrite, a --resume without a resume file."""
+def _check_outputs(cfg: TrainConfig) -> Tuple[Path, Path]:
+    """(output, resume file) of ``cfg``, refused before any work (OutputError, CheckpointError)
+    when one cannot be written: a folder, a missing or unwritable folder, an existing run without
+    --resume/--overwrite, a --resume without a resume file. The log: :func:`_check_log`."""
     output = Path(cfg.output).expanduser()
     resume_file = resume_path_for(output)
-    log_file = Path(cfg.log).expanduser() if cfg.log else log_path_for(output)
-    if cfg.log and log_file.resolve() in (output.resolve(), resume_file.resolve()):
-        raise UsageError("--log %s is where the %s goes: choose another --log"
-                         % (log_file, "--output checkpoint" if log_file.resolve() == output.resolve()
-                            else "resume file of --output"))
     check_output_file(output, overwrite=True, option="--output", example="model.pt")
     card_file = checkpoint_card_path(output)
     for path, what in ((resume_file, "the resume file"), (card_file, "the model card")):
@@ -818,8 +998,22 @@ def _check_outputs(cfg: TrainConfig) -> Tuple[Path, Path, Path]:
         if existing is not None:
             raise OutputError("%s exists: pass --resume to continue that run, --overwrite to start over, "
                               "or choose another --output" % existing)
+    return output, resume_file
+
+
+def _check_log(cfg: TrainConfig, output: Path, resume_file: Path) -> Path:
+    """The log of the resolved ``cfg`` (on resume, a --log left out is the run's), refused before
+    any work (UsageError, OutputError) when it is another output of the run, a folder, exists
+    without --overwrite/--resume, or its folder is missing or not writable."""
+    log_file = Path(cfg.log).expanduser() if cfg.log else log_path_for(output)
+    if cfg.log:
+        taken = {output.resolve(): "--output checkpoint", resume_file.resolve(): "resume file of --output",
+                 checkpoint_card_path(output).resolve(): "model card of --output"}
+        if log_file.resolve() in taken:
+            raise UsageError("--log %s is where the %s goes: choose another --log"
+                             % (log_file, taken[log_file.resolve()]))
     check_output_file(log_file, overwrite=cfg.overwrite or cfg.resume, option="--log", example="train.log.jsonl")
-    return output, resume_file, log_file
+    return log_file
 
 
 def _test_card(dataset: str) -> ModelCard:

@@ -260,12 +260,12 @@ def test_ddp_two_gloo_processes(tmp_path):
 
 # --- bad input: one line, exit 2, nothing written --------------------------------------------------
 
-def _folder(root, rgb_hw=(8, 10), depth_hw=(8, 10), depth_dtype=np.uint16, n=1):
+def _folder(root, rgb_hw=(8, 10), depth_hw=(8, 10), depth_dtype=np.uint16, n=1, depth_value=100):
     (root / "rgb").mkdir(parents=True)
     (root / "depth").mkdir()
     for i in range(n):
         cv2.imwrite(str(root / "rgb" / ("%d.png" % i)), np.full(rgb_hw + (3,), 128, np.uint8))
-        cv2.imwrite(str(root / "depth" / ("%d.png" % i)), np.full(depth_hw, 100, depth_dtype))
+        cv2.imwrite(str(root / "depth" / ("%d.png" % i)), np.full(depth_hw, depth_value, depth_dtype))
     return root
 
 
@@ -282,6 +282,10 @@ def _train_cli(data, out, *extra, fmt="icl", variant="xxs"):
     ("dtype", "has dtype uint8: this format stores uint16 depth"),
     ("batch", "batch size 9 is larger than the 2 training pairs"),
     ("depth-root", r"format icl does not take --depth-root \(it takes: --depth-scale\)"),
+    # No valid depth (at or below the card's 1 mm, or beyond its cap): refused before any training.
+    ("depth-scale", r"depth \S*data/depth/0.png has no valid pixel for the nyu card \(0.0001 to 0.0001 m; valid: "
+                    r"above 0.001 m, up to 10 m\): check --depth-scale, the stored value per metre \(now 1e\+06\)$"),
+    ("no-depth", r"depth \S*data/depth/[01].png is 0 everywhere \(no depth\): check the depth files$"),
 ])
 def test_bad_training_data(tmp_path, case, msg):
     data = tmp_path / "data"
@@ -299,6 +303,11 @@ def test_bad_training_data(tmp_path, case, msg):
     elif case == "depth-root":
         _folder(data, n=2)
         extra = ["--depth-root", str(tmp_path)]
+    elif case == "depth-scale":
+        _folder(data, n=2)                               # 100 per pixel: 0.1 mm at 1e6 per metre
+        extra = ["--depth-scale", "1000000", "--val-fraction", "0"]
+    elif case == "no-depth":
+        _folder(data, n=2, depth_value=0)
     elif case == "missing":
         data = tmp_path / "nowhere"
     out = tmp_path / "out.pt"
@@ -406,6 +415,7 @@ def test_resume_refuses_options_that_differ_from_the_run(tmp_path, monkeypatch):
     ("log-missing-folder", ["missing does not exist: create it or choose another --log"]),
     ("log-exists", ["old.jsonl exists: pass --overwrite to replace it, or choose another --log"]),
     ("log-is-output", ["is where the --output checkpoint goes: choose another --log"]),
+    ("log-is-card", ["out.pt.card.json is where the model card of --output goes: choose another --log"]),
     ("val-format-alone", ["--val-format icl says the format of --val-data, but no --val-data is given"]),
     ("val-fraction-and-val-data", ["--val-fraction holds out part of --data, but --val-data", "give only one"]),
     ("resume-and-overwrite", ["--resume continues the run in", "--overwrite starts over", "give only one"]),
@@ -435,6 +445,8 @@ def test_outputs_and_contradictions_are_refused_before_training(tmp_path, monkey
         extra = ["--log", str(tmp_path / "old.jsonl")]
     elif case == "log-is-output":
         extra = ["--log", str(out)]
+    elif case == "log-is-card":
+        extra = ["--log", str(tmp_path / "out.pt.card.json")]
     elif case == "val-format-alone":
         extra = ["--val-format", "icl"]
     elif case == "val-fraction-and-val-data":
@@ -483,3 +495,248 @@ def test_the_same_weights_save_to_the_same_bytes(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.pt", "b.pt"]        # no temporary left
     back = torch.load(str(tmp_path / "a.pt"), map_location="cpu", weights_only=True)
     assert all(torch.equal(back[k], v) for k, v in sd.items())
+
+
+# --- the card from the weights; notes --------------------------------------------------------------
+
+KITTI_XXS = SHARED / "weights" / "build_model_best_kitti_xxs"       # the official kitti-xxs, by checksum
+
+
+def _start(log_path):
+    return [json.loads(l) for l in Path(log_path).read_text().splitlines() if '"event": "start"' in l][-1]
+
+
+def test_official_kitti_weights_train_for_the_kitti_card_without_dataset(tmp_path):
+    # redwood data (an NYU-card format): the KITTI weights keep their card, x/255 input and dm output.
+    from meter_edge.train import default_output
+
+    r = train(_cfg(tmp_path / "k.pt", variant="xxs", weights=str(KITTI_XXS), epochs=1, lr=1e-4))
+    assert (r.card.dataset, r.card.normalization, r.card.output_unit, r.card.depth_cap_m) == ("kitti", "unit", "dm", 80)
+    assert r.card.input_size == (64, 64) and r.notes == []
+    start = _start(r.log_path)
+    assert start["loss_weights"] == {"lambda1": 0.5, "lambda2": 10.0, "lambda3": 10.0}      # dm defaults
+    assert start["notes"] == []
+    assert json.loads((tmp_path / "k.pt.card.json").read_text())["output_unit"] == "dm"
+    assert default_output("xxs", None, "redwood", str(KITTI_XXS)) == Path("meter_xxs_kitti.pt")
+    assert default_output("xxs", "nyu", "redwood", str(KITTI_XXS)) == Path("meter_xxs_nyu.pt")
+
+
+def test_a_carded_checkpoint_fine_tunes_at_its_card_and_size(tmp_path):
+    first = train(_cfg(tmp_path / "a.pt", dataset="kitti", input_size=(64, 128), epochs=1))
+    tuned = train(_cfg(tmp_path / "b.pt", weights=str(first.output), input_size=None, epochs=1))
+    assert (tuned.card.dataset, tuned.card.input_size, tuned.card.output_unit) == ("kitti", (64, 128), "dm")
+    assert tuned.history[0]["samples"] == 5 and tuned.notes == []
+
+
+def test_a_dataset_other_than_the_weights_card_is_noted(tmp_path):
+    out = tmp_path / "nyu_from_kitti.pt"
+    r = runner.invoke(app, ["train", "--data", str(REDWOOD), "--format", "redwood", "--variant", "xxs", "--weights",
+                            str(KITTI_XXS), "--dataset", "nyu", "--input-size", "64x64", "--epochs", "1", "-b", "5",
+                            "--val-fraction", "0", "--output", str(out), "--quiet"])
+    assert r.exit_code == 0, r.output
+    note = ("--weights %s were trained for the kitti card; --dataset nyu trains them for the nyu card: input "
+            "normalization unit -> standardize, output unit dm -> cm" % KITTI_XXS)
+    assert r.stderr.splitlines() == ["note: " + note]
+    assert _start(tmp_path / "nyu_from_kitti.pt.log.jsonl")["notes"] == [note]
+    assert json.loads((tmp_path / "nyu_from_kitti.pt.card.json").read_text())["output_unit"] == "cm"
+    # Without --input-size the size is the weights' card's (KITTI's 192x636), and the note says so.
+    from meter_edge.datasets import open_dataset as _open
+    from meter_edge.train import _card_for
+
+    card, notes = _card_for(TrainConfig(str(REDWOOD), "redwood", "xxs", str(out), dataset="nyu",
+                                        weights=str(KITTI_XXS)), "xxs", _open(REDWOOD, "redwood"), None, None)
+    assert card.input_size == (192, 636) and card.dataset == "nyu"
+    assert notes == [note + " (input size 192x636, the weights'; --input-size to change it)"]
+
+
+def test_a_single_pair_validating_on_itself_is_noted(tmp_path):
+    data = _folder(tmp_path / "one")
+    r = train(_cfg(tmp_path / "o.pt", data=str(data), format="icl", val_fraction=None, batch_size=1, epochs=1))
+    assert r.notes == ["%s has a single pair: it validates on that training pair (pass --val-data for a separate "
+                       "validation set)" % data]
+    assert r.history[0]["samples"] == 1 and r.history[0]["val_images"] == 1
+    assert _start(r.log_path)["notes"] == r.notes
+
+
+# --- resume: the validation set, the log, a missing best checkpoint ---------------------------------
+
+def test_resume_keeps_the_validation_set_of_the_run(tmp_path):
+    first = train(_cfg(tmp_path / "v.pt", epochs=1, val_fraction=None, val_data=str(REDWOOD)))
+    run = load_resume_state(first.resume_path, "test")["run"]
+    assert run["val_data"] == str(REDWOOD.resolve()) and run["val_format"] == "redwood" and run["log"] is None
+    before = first.resume_path.read_bytes()
+    icl = SHARED / "data" / "rgbd" / "icl_livingroom1"
+    for kw, msg in (
+            (dict(val_data=str(icl)), "--val-data %s differs from the run being resumed (%s): drop --val-data, or "
+                                      "start a new run with another --output" % (icl.resolve(), REDWOOD.resolve())),
+            (dict(val_data=str(REDWOOD), val_format="folder"),
+             "--val-format folder differs from the run being resumed (redwood): drop --val-format"),
+            (dict(val_fraction=0.2), "--val-fraction 0.2 differs from the run being resumed (it validated on "
+                                     "--val-data %s)" % REDWOOD.resolve())):
+        with pytest.raises(UsageError, match=re.escape(msg)):
+            train(_cfg(tmp_path / "v.pt", epochs=2, resume=True, **dict(dict(val_fraction=None), **kw)))
+    assert first.resume_path.read_bytes() == before
+    # Left out, it is the run's; given again (another spelling of the same folder), accepted.
+    r = train(_cfg(tmp_path / "v.pt", epochs=2, resume=True, val_fraction=None))
+    assert [h["epoch"] for h in r.history] == [2] and r.history[0]["val_images"] == 5
+    assert _start(r.log_path)["config"]["val_data"] == str(REDWOOD.resolve())
+    r = train(_cfg(tmp_path / "v.pt", epochs=3, resume=True, val_fraction=None,
+                   val_data=str(REDWOOD / ".." / "redwood")))
+    assert [h["epoch"] for h in r.history] == [3]
+
+
+def test_resume_continues_a_custom_log(tmp_path):
+    log = tmp_path / "logs" / "mine.jsonl"
+    log.parent.mkdir()
+    train(_cfg(tmp_path / "c.pt", epochs=1, log=str(log)))
+    r = train(_cfg(tmp_path / "c.pt", epochs=2, resume=True))               # no log: the run's
+    assert r.log_path == log and not (tmp_path / "c.pt.log.jsonl").exists()
+    assert [json.loads(l).get("epoch") for l in log.read_text().splitlines()
+            if '"event": "epoch"' in l] == [1, 2]
+
+
+def test_resume_without_the_best_checkpoint_saves_the_next_epoch(tmp_path):
+    first = train(_cfg(tmp_path / "m.pt", epochs=1))
+    # The stored best (an RMSE no epoch beats) would keep any later epoch from being saved.
+    state = torch.load(str(first.resume_path), map_location="cpu", weights_only=True)
+    state["best_metric"] = 0.0
+    torch.save(state, str(first.resume_path))
+    first.output.unlink()
+    r = train(_cfg(tmp_path / "m.pt", epochs=2, resume=True))
+    assert r.notes == ["the best checkpoint %s (epoch 1) is missing: epoch 2 is saved as the best, with its card"
+                       % first.output]
+    assert r.best_epoch == 2 and r.history[0]["best"] and first.output.is_file()
+    from meter_edge.cards import read_checkpoint_card
+    from meter_edge.weights import sha256_file
+
+    assert read_checkpoint_card(first.output).checkpoint_sha256 == sha256_file(first.output)
+
+
+# --- a failed or interrupted run: what is kept, what is said ------------------------------------------
+
+def test_a_failed_overwrite_run_leaves_the_previous_run_intact(tmp_path):
+    out = tmp_path / "o.pt"
+    train(_cfg(out, epochs=1))
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert sorted(before) == ["o.pt", "o.pt.card.json", "o.pt.log.jsonl", "o.pt.resume"]
+    with pytest.raises(UsageError, match="training diverged"):
+        train(_cfg(out, epochs=1, lr=1e6, overwrite=True))
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before      # the old log too, no temporary
+    # A new run writes its log beside the old one until its first checkpoint, then replaces it.
+    seen = []
+
+    def on_step(s):
+        if s["epoch"] == 1 and s["step"] == 1:
+            seen.extend(sorted(p.name for p in tmp_path.iterdir()))
+
+    r = train(_cfg(out, epochs=1, overwrite=True, seed=1), on_step=on_step)
+    temps = [n for n in seen if n not in before]
+    assert len(temps) == 1 and re.fullmatch(r"\.o\.pt\.log\.\w+\.part\.jsonl", temps[0]), seen
+    assert (tmp_path / "o.pt.log.jsonl").read_bytes() != before["o.pt.log.jsonl"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before)
+    assert [json.loads(l)["event"] for l in r.log_path.read_text().splitlines()] == ["start", "epoch", "end"]
+
+
+def test_divergence_names_the_stepped_lr(tmp_path, monkeypatch):
+    # A loss that turns NaN at epoch 2 (3 steps per epoch): the lr there is 5e-3 x 0.1.
+    import meter_edge.train as train_mod
+
+    class NaNLater(train_mod.BalancedLoss):
+        calls = 0
+
+        def forward(self, pred, gt, mask=None):
+            terms = super().forward(pred, gt, mask)
+            NaNLater.calls += 1
+            if NaNLater.calls > 3:
+                terms["loss"] = terms["loss"] * float("nan")
+            return terms
+
+    monkeypatch.setattr(train_mod, "BalancedLoss", NaNLater)
+    with pytest.raises(UsageError, match=re.escape("training diverged at epoch 2, step 1 (loss nan at lr 0.0005): "
+                                                   "lower --lr (now 0.005)")):
+        train(_cfg(tmp_path / "d.pt", epochs=2, lr=5e-3, lr_step_epochs=1))
+    assert (tmp_path / "d.pt").is_file()                # epoch 1's checkpoint stays
+
+
+def test_an_interrupted_run_says_how_to_continue(tmp_path):
+    from meter_edge.train import TrainingInterrupted
+
+    def stop_at(epoch):
+        def on_step(s):
+            if s["epoch"] == epoch:
+                raise KeyboardInterrupt
+        return on_step
+
+    with pytest.raises(TrainingInterrupted, match=r"^interrupted before the first epoch was saved: nothing of this "
+                                                  r"run was kept; run the command again$"):
+        train(_cfg(tmp_path / "i.pt", epochs=3), on_step=stop_at(1))
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(TrainingInterrupted) as exc:
+        train(_cfg(tmp_path / "i.pt", epochs=3), on_step=stop_at(2))
+    assert str(exc.value) == ("interrupted after epoch 1 of 3 (saved in %s): continue with the same command and "
+                              "--resume, from epoch 2" % (tmp_path / "i.pt.resume"))
+    r = train(_cfg(tmp_path / "i.pt", epochs=3, resume=True))
+    assert [h["epoch"] for h in r.history] == [2, 3]
+
+
+def test_the_cli_prints_the_interruption_line(tmp_path, monkeypatch):
+    import meter_edge.train as train_mod
+
+    def interrupted(cfg, **kw):
+        raise train_mod.TrainingInterrupted("interrupted after epoch 4 of 9 (saved in x.resume): continue with the "
+                                            "same command and --resume, from epoch 5")
+
+    monkeypatch.setattr(train_mod, "train", interrupted)
+    r = _train_cli(REDWOOD, tmp_path / "x.pt", fmt="redwood")
+    assert r.exit_code == 130 and r.stderr == ("error: interrupted after epoch 4 of 9 (saved in x.resume): continue "
+                                               "with the same command and --resume, from epoch 5\n")
+
+
+def test_a_rank_after_rank_0_failed_stops_with_one_line(tmp_path, monkeypatch):
+    # Stand-in for a 2-process run whose rank 0 failed: this process is rank 1, and its first
+    # collective op (the all_reduce of the epoch's loss sums) gets gloo's error.
+    import meter_edge.train as train_mod
+
+    def closed(*a, **k):
+        raise torch.distributed.DistBackendError("[gloo/transport/tcp/pair.cc:534] Connection closed by peer")
+
+    monkeypatch.setattr(train_mod, "_distribute", lambda model, procs: model)     # no process group to wrap in
+    for rank, code in ((1, 1), (0, None)):
+        monkeypatch.setattr(train_mod, "_start_processes",
+                            lambda cfg, rank=rank: train_mod._Procs(2, rank, rank, torch.device("cpu")))
+        monkeypatch.setattr(train_mod.dist, "all_reduce", closed)
+        out = tmp_path / ("r%d.pt" % rank)
+        r = _train_cli(REDWOOD, out, "--batch-size", "2", fmt="redwood", variant="xxs")
+        if code is not None:
+            assert r.exit_code == code, r.output
+            assert r.stderr == "error: rank 1 stopped: rank 0 failed (see its error)\n"
+        else:                                            # rank 0 reports the error itself
+            assert isinstance(r.exception, torch.distributed.DistBackendError)
+        assert not out.exists()
+
+
+def test_train_help_names_the_loss_weights_and_validation_crops():
+    r = runner.invoke(app, ["train", "--help"], terminal_width=200)
+    text = " ".join(r.output.split())
+    assert r.exit_code == 0
+    assert "the balanced loss (lambda1 0.5, lambda2 = lambda3 = 100 for cm (nyu), 10 for dm (kitti))" in text
+    assert "(crop, as eval: nyu for nyu-mat, nyu-csv; garg for kitti; none for folder, icl, redwood, tum, sun, " \
+           "nyu-raw)" in text
+
+
+def test_training_counts_the_depth_evaluation_counts(tmp_path):
+    # Half the image at 0.5 mm (at or below the card's 1 mm: invalid, as eval has it), half at 1 m.
+    from meter_edge.train import TrainingSet, _test_card
+
+    root = tmp_path / "d"
+    (root / "rgb").mkdir(parents=True)
+    (root / "depth").mkdir()
+    cv2.imwrite(str(root / "rgb" / "0.png"), np.full((64, 64, 3), 128, np.uint8))
+    depth = np.full((64, 64), 2000, np.uint16)
+    depth[:, :32] = 1
+    cv2.imwrite(str(root / "depth" / "0.png"), depth)
+    ts = TrainingSet(open_dataset(root, "folder", depth_scale=2000), [0], _test_card("nyu"), None)
+    _, target, mask = ts[0]
+    assert mask.shape == (1, 16, 16)
+    assert not mask[0, :, :8].any() and mask[0, :, 8:].all()
+    np.testing.assert_allclose(target[0, :, 8:].numpy(), 100.0)            # 1 m in cm

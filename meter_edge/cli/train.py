@@ -6,25 +6,47 @@ from typing import Optional
 
 import typer
 
-from ..cards import checkpoint_card_path
-from ..datasets import FORMAT_NAMES
+from ..cards import DATASETS, checkpoint_card_path
+from ..datasets import FORMAT_NAMES, FORMATS
+from ..loss_weights import STRUCTURE_WEIGHT_PER_UNIT, LossWeights
 from . import _common as c
 
 Format = Enum("Format", {n: n for n in FORMAT_NAMES}, type=str)
 Device = Enum("Device", {"cpu": "cpu", "cuda": "cuda"}, type=str)
 
+
+def _loss_weights_help() -> str:
+    """The balanced loss's default weights, per card unit (from meter_edge.loss_weights)."""
+    per_card = ["%g for %s (%s)" % (STRUCTURE_WEIGHT_PER_UNIT[d.output_unit], d.output_unit, d.name)
+                for d in DATASETS.values()]
+    return "lambda1 %g, lambda2 = lambda3 = %s" % (LossWeights.lambda1, ", ".join(per_card))
+
+
+def _crops_help() -> str:
+    """The validation crop per data format (each reader's default_crop, as eval takes it)."""
+    by_crop = {}  # type: dict
+    for f in FORMATS.values():
+        by_crop.setdefault(f.reader.default_crop or "none", []).append(f.name)
+    return "; ".join("%s for %s" % (crop, ", ".join(names))
+                     for crop, names in sorted(by_crop.items(), key=lambda kv: kv[0] == "none"))
+
+
 HELP = (
     "Train or fine-tune METER with the paper's recipe: AdamW (0.9/0.999, wd 0.01), lr x0.1 every 20 "
-    "epochs, the balanced loss, the default + shifting-strategy augmentation, validation with the "
-    "paper's metrics every epoch.\n\n"
+    "epochs, the balanced loss (" + _loss_weights_help() + "), the default + shifting-strategy "
+    "augmentation, validation with the paper's metrics every epoch (crop, as eval: " + _crops_help() + ").\n\n"
+    "The card (input normalization, output unit, input size) is --dataset's, else the --weights' own (an "
+    "official checkpoint, or one train wrote a card for), else the data format's; a --dataset other than the "
+    "weights' fine-tunes them for another card (noted).\n\n"
     "The best epoch (lowest validation RMSE) is kept at --output as a plain state dict in the "
     "official layout (loads in every meter-edge command and the authors' code), with its model card "
     "in OUTPUT.card.json (the dataset, input size and units it was trained for: export, check and eval "
     "read it); OUTPUT.resume holds the optimizer state and the run's settings for --resume; "
     "OUTPUT.log.jsonl one JSON line per epoch. "
     "--batch-size is the global batch; several GPUs or CPU processes: run under torchrun.\n\n"
-    "--resume continues the run with its own card, batch, lr schedule, seed, validation split and "
-    "augmentation: leave those options out (or repeat them unchanged); a different value is refused.\n\n"
+    "--resume continues the run with its own card, batch, lr schedule, seed, validation split or set, "
+    "augmentation and log: leave those options out (or repeat them unchanged); a different value is refused "
+    "(the log may move). After Ctrl-C, the same command with --resume continues from the next epoch.\n\n"
     "Examples:\n\n"
     "  meter-edge train --data nyu_data/data/nyu2_train.csv --format nyu-csv --variant xxs --output xxs.pt\n\n"
     "  meter-edge train --data my_robot --format folder --variant xxs --weights nyu-xxs --epochs 10 "
@@ -41,8 +63,8 @@ def register(app: typer.Typer) -> None:
         format: Format = typer.Option(..., "--format", "-f", help="Dataset format."),
         variant: c.Variant = typer.Option(..., "--variant", "-v", help="Model size."),
         dataset: Optional[c.Dataset] = typer.Option(None, "--dataset", "-d", help="Card: nyu (cm, standardized "
-                                                    "input) or kitti (dm, x/255); default from --format (on "
-                                                    "--resume the run's)."),
+                                                    "input) or kitti (dm, x/255); default the --weights' card, "
+                                                    "else from --format (on --resume the run's)."),
         epochs: int = typer.Option(60, "--epochs", help="Epochs in all, resumed ones included (the paper: 60)."),
         batch_size: Optional[int] = typer.Option(None, "--batch-size", "-b", help="Global batch size (default "
                                                  "128, the paper's; on --resume the run's)."),
@@ -55,11 +77,14 @@ def register(app: typer.Typer) -> None:
                                               help="Best checkpoint (default meter_VARIANT_DATASET.pt)."),
         resume: bool = typer.Option(False, "--resume", help="Continue from OUTPUT.resume (appends to the log)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Start over even if OUTPUT, OUTPUT.resume or "
-                                       "the log exist (not with --resume)."),
+                                       "the log exist (not with --resume); they are replaced at the new run's "
+                                       "first checkpoint."),
         device: Device = typer.Option("cpu", "--device", help="cpu or cuda."),
-        input_size: Optional[str] = typer.Option(None, "--input-size", help="HxW (default: the card's, 192x256 "
-                                                 "NYU, 192x636 KITTI; on --resume the run's)."),
-        val_data: Optional[Path] = typer.Option(None, "--val-data", help="Separate validation data."),
+        input_size: Optional[str] = typer.Option(None, "--input-size", help="HxW (default: the --weights' "
+                                                 "card's, else the card's, 192x256 NYU, 192x636 KITTI; on "
+                                                 "--resume the run's)."),
+        val_data: Optional[Path] = typer.Option(None, "--val-data", help="Separate validation data (on "
+                                                "--resume the run's)."),
         val_format: Optional[Format] = typer.Option(None, "--val-format", help="Format of --val-data "
                                                     "(default: --format)."),
         val_fraction: Optional[float] = typer.Option(None, "--val-fraction", help="Hold out this fraction of "
@@ -71,7 +96,8 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(0, "--workers", help="Data loader worker processes."),
         seed: Optional[int] = typer.Option(None, "--seed", help="Seed of init, shuffling and augmentation "
                                            "(default 0; on --resume the run's)."),
-        log: Optional[Path] = typer.Option(None, "--log", help="JSON-lines log (default OUTPUT.log.jsonl)."),
+        log: Optional[Path] = typer.Option(None, "--log", help="JSON-lines log (default OUTPUT.log.jsonl; on "
+                                           "--resume the run's)."),
         depth_scale: Optional[float] = typer.Option(None, "--depth-scale",
                                                     help="Stored depth value per metre (folder/icl/redwood/tum)."),
         list_file: Optional[Path] = typer.Option(None, "--list", help="kitti: the Eigen split file list."),
@@ -81,10 +107,10 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress output."),
     ) -> None:
         from ..sizes import parse_input_size
-        from ..train import TrainConfig, default_output, train
+        from ..train import TrainConfig, TrainingInterrupted, default_output, train
 
         fmt = c.enum_value(format)
-        out = output or default_output(c.enum_value(variant), c.enum_value(dataset), fmt)
+        out = output or default_output(c.enum_value(variant), c.enum_value(dataset), fmt, weights)
         cfg = TrainConfig(
             data=str(data), format=fmt, variant=c.enum_value(variant), output=str(out),
             dataset=c.enum_value(dataset), epochs=epochs, batch_size=batch_size, lr=lr, lr_step_epochs=lr_step,
@@ -96,16 +122,19 @@ def register(app: typer.Typer) -> None:
             dataset_options={k: v for k, v in (("depth_scale", depth_scale), ("list_file", list_file),
                                                ("depth_root", depth_root)) if v is not None})
         show = not quiet and not as_json
-        if show and sys.stderr.isatty():
-            result = _train_with_bar(cfg, train)
-        else:
-            result = train(cfg, on_epoch=_print_epoch if show else None)
+        try:
+            if show and sys.stderr.isatty():
+                result = _train_with_bar(cfg, train)
+            else:
+                result = train(cfg, on_epoch=_print_epoch if show else None, on_note=None if as_json else _print_note)
+        except TrainingInterrupted as exc:
+            raise c.fail(str(exc), 130) from None
         if result.rank != 0:  # under torchrun only rank 0 reports
             return
         summary = {"output": str(result.output), "best_epoch": result.best_epoch,
                    "best_val_rmse_m": result.best_metric, "epochs_run": result.epochs_run,
                    "card": str(checkpoint_card_path(result.output)), "resume": str(result.resume_path),
-                   "log": str(result.log_path)}
+                   "log": str(result.log_path), "notes": result.notes}
         if as_json:
             c.print_json(summary)
             return
@@ -114,6 +143,11 @@ def register(app: typer.Typer) -> None:
                                                        result.log_path))
         if result.card is not None:
             typer.echo("export it: meter-edge export --variant %s --weights %s" % (result.card.variant, result.output))
+
+
+def _print_note(note: str) -> None:
+    sys.stderr.write("note: %s\n" % note)
+    sys.stderr.flush()
 
 
 def _print_epoch(r) -> None:
@@ -144,4 +178,7 @@ def _train_with_bar(cfg, train):
                 r["epoch"], r["train"]["loss"], r["val"]["rmse_m"], r["val"]["rel"], r["val"]["delta1"],
                 "  *best" if r["best"] else ""))
 
-        return train(cfg, on_step=on_step, on_epoch=on_epoch)
+        def on_note(n):
+            bar.console.print("note: %s" % n, markup=False, highlight=False)
+
+        return train(cfg, on_step=on_step, on_epoch=on_epoch, on_note=on_note)
