@@ -536,13 +536,14 @@ def _card_for(cfg: TrainConfig, variant: str, data: DepthDataset, state: Optiona
     """The card the run trains for, checked against the run being resumed, and its notes.
 
     The dataset (card) is --dataset, else the --weights' own card's (:func:`weights_card`), else
-    the data format's; the input size --input-size, else the weights' card's, else the card's. A
-    --dataset other than the weights' card is transfer learning: allowed, with a note saying what
-    changes (the input normalization and the output unit)."""
+    the data format's; the input size --input-size, else the weights' card's when the run keeps
+    their dataset, else the dataset's. A --dataset other than the weights' card is transfer
+    learning: allowed, with a note saying what changes (normalization, output unit, size)."""
     own = weights_card(cfg.weights, variant)
     dataset_name = get_dataset(cfg.dataset or (own.dataset if own is not None else data.dataset)).name
     card = official_card(variant, dataset_name) if variant != "test" else _test_card(dataset_name)
-    size = cfg.input_size if cfg.input_size is not None else (own.input_size if own is not None else None)
+    keeps_own = own is not None and own.dataset == dataset_name
+    size = cfg.input_size if cfg.input_size is not None else (own.input_size if keeps_own else None)
     if size is not None:
         card = card.with_overrides(input_size=parse_input_size(size))
     card = card.with_overrides(checkpoint=str(cfg.output))
@@ -551,12 +552,10 @@ def _card_for(cfg: TrainConfig, variant: str, data: DepthDataset, state: Optiona
     notes = []  # type: List[str]
     if own is not None and own.dataset != card.dataset:
         notes.append("--weights %s were trained for the %s card; --dataset %s trains them for the %s card: input "
-                     "normalization %s -> %s, output unit %s -> %s%s"
+                     "normalization %s -> %s, output unit %s -> %s, input size %s -> %s"
                      % (cfg.weights, own.dataset, card.dataset, card.dataset, own.normalization,
                         card.normalization, own.output_unit, card.output_unit,
-                        "" if cfg.input_size is not None else
-                        " (input size %s, the weights'; --input-size to change it)"
-                        % "x".join(str(v) for v in card.input_size)))
+                        "x".join(str(v) for v in own.input_size), "x".join(str(v) for v in card.input_size)))
     return card, notes
 
 

@@ -535,18 +535,18 @@ def test_a_dataset_other_than_the_weights_card_is_noted(tmp_path):
                             "--val-fraction", "0", "--output", str(out), "--quiet"])
     assert r.exit_code == 0, r.output
     note = ("--weights %s were trained for the kitti card; --dataset nyu trains them for the nyu card: input "
-            "normalization unit -> standardize, output unit dm -> cm" % KITTI_XXS)
-    assert r.stderr.splitlines() == ["note: " + note]
-    assert _start(tmp_path / "nyu_from_kitti.pt.log.jsonl")["notes"] == [note]
+            "normalization unit -> standardize, output unit dm -> cm, input size 192x636 -> %%s" % KITTI_XXS)
+    assert r.stderr.splitlines() == ["note: " + note % "64x64"]
+    assert _start(tmp_path / "nyu_from_kitti.pt.log.jsonl")["notes"] == [note % "64x64"]
     assert json.loads((tmp_path / "nyu_from_kitti.pt.card.json").read_text())["output_unit"] == "cm"
-    # Without --input-size the size is the weights' card's (KITTI's 192x636), and the note says so.
+    # Without --input-size the size is the new card's (NYU's 192x256): the whole card changes.
     from meter_edge.datasets import open_dataset as _open
     from meter_edge.train import _card_for
 
     card, notes = _card_for(TrainConfig(str(REDWOOD), "redwood", "xxs", str(out), dataset="nyu",
                                         weights=str(KITTI_XXS)), "xxs", _open(REDWOOD, "redwood"), None, None)
-    assert card.input_size == (192, 636) and card.dataset == "nyu"
-    assert notes == [note + " (input size 192x636, the weights'; --input-size to change it)"]
+    assert card.input_size == (192, 256) and card.dataset == "nyu"
+    assert notes == [note % "192x256"]
 
 
 def test_a_single_pair_validating_on_itself_is_noted(tmp_path):

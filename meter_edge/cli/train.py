@@ -81,8 +81,8 @@ def register(app: typer.Typer) -> None:
                                        "first checkpoint."),
         device: Device = typer.Option("cpu", "--device", help="cpu or cuda."),
         input_size: Optional[str] = typer.Option(None, "--input-size", help="HxW (default: the --weights' "
-                                                 "card's, else the card's, 192x256 NYU, 192x636 KITTI; on "
-                                                 "--resume the run's)."),
+                                                 "card's while their dataset is kept, else the dataset's, "
+                                                 "192x256 NYU, 192x636 KITTI; on --resume the run's)."),
         val_data: Optional[Path] = typer.Option(None, "--val-data", help="Separate validation data (on "
                                                 "--resume the run's)."),
         val_format: Optional[Format] = typer.Option(None, "--val-format", help="Format of --val-data "
