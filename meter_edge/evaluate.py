@@ -22,7 +22,7 @@ from .atomic import check_output_file, write_text_atomic
 from .cards import MIN_DEPTH_M, ModelCard, card_for_weights, weights_have_card
 from .datasets import DepthDataset, get_format, open_dataset
 from .errors import InputError, OutputError, UsageError
-from .metrics import METRIC_NAMES, crop_mask, image_metrics, mean_metrics
+from .metrics import CROP_DATASETS, METRIC_NAMES, crop_mask, image_metrics, mean_metrics
 from .paper import PAPER_TEST_SETS, paper_accuracy
 from .runtime.postprocess import postprocess
 from .runtime.preprocess import preprocess
@@ -302,6 +302,9 @@ def evaluate_model(data: Union[str, Path], format: str, *, model: Optional[Union
     report = evaluate(ds, predictor, cap_m=cap_m, min_m=min_m, crop=crop, median_scaling=median_scaling,
                       limit=limit, progress=progress)
     report.protocol.update({"data": str(data), "format": fmt.name})
+    if CROP_DATASETS.get(crop, card.dataset) != card.dataset:
+        report.notes.append("--crop %s is a %s crop, and this model has the %s card: is that the crop you meant?"
+                            % (crop, {"kitti": "KITTI", "nyu": "NYU"}[CROP_DATASETS[crop]], card.dataset))
     if model is None and dataset is None and not weights_have_card(weights):
         report.notes.append("%s has neither an official checksum nor a model card (train writes one): evaluated with "
                             "the %s card, this data format's; pass --dataset if it was trained for another"

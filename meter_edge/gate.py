@@ -446,6 +446,16 @@ def _reference_weights(card: ModelCard, weights: Optional[Union[str, Path]], mod
     return path
 
 
+def _default_opset(model_path: Path) -> Optional[int]:
+    """The file's ai.onnx opset (its opset_import), or None where onnx is not installed (a device)."""
+    try:
+        import onnx
+    except ImportError:
+        return None
+    m = onnx.load(str(model_path), load_external_data=False)
+    return next((int(o.version) for o in m.opset_import if o.domain in ("", "ai.onnx")), None)
+
+
 def _card_from_weights(weights: Optional[Union[str, Path]], runner: Any, model_path: Path) -> Tuple[ModelCard, str]:
     """The card of a card-less ONNX file from ``weights``: the official checkpoint it names (or
     whose file it is, by hash), at the graph's input size, fp32. Raises ModelCardError saying
@@ -466,6 +476,9 @@ def _card_from_weights(weights: Optional[Union[str, Path]], runner: Any, model_p
     hw = list(runner.input_shape)[-2:]
     if len(hw) == 2 and all(isinstance(v, int) for v in hw) and tuple(hw) != tuple(card.input_size):
         card = card.with_overrides(input_size=(int(hw[0]), int(hw[1])))
+    opset = _default_opset(model_path)
+    if opset is not None:
+        card = card.with_overrides(opset=opset)
     h, w = card.input_size
     what = ("the official %s model" % card.checkpoint if official.is_official_name(card.checkpoint or "")
             else "the model of %s" % card.checkpoint)

@@ -38,6 +38,8 @@ CROPS = {
     "nyu": (45.0 / 480.0, 471.0 / 480.0, 41.0 / 640.0, 601.0 / 640.0),
 }
 CROP_NAMES = ("none",) + tuple(CROPS)
+# The dataset each crop belongs to: Garg et al.'s and Eigen et al.'s KITTI crops, Eigen's NYU crop.
+CROP_DATASETS = {"garg": "kitti", "eigen": "kitti", "nyu": "nyu"}
 
 
 def crop_mask(shape_hw: Tuple[int, int], crop: Optional[str]) -> np.ndarray:

@@ -6,8 +6,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export PATH="$PWD/.venv/bin:$PATH"
-# Keep the demo's cache inside the checkout unless the user chose one.
-export METER_EDGE_HOME="${METER_EDGE_HOME:-$PWD/.meter-edge}"
+# The checkpoint goes to meter-edge's own cache ($METER_EDGE_HOME, default ~/.cache/meter-edge),
+# where every later command finds it.
 if [ -z "${METER_EDGE_WEIGHTS_URL:-}" ] && [ -d ../shared/weights ]; then
   # Offline build machines carry the authors' XXS files in ../shared/weights: serve them as the mirror.
   export METER_EDGE_WEIGHTS_URL="file://$(cd ../shared/weights && pwd)/"

@@ -114,7 +114,7 @@ def test_a_file_without_a_card_is_checked_against_official_weights(bare_model, r
     monkeypatch.setenv("METER_EDGE_HOME", str(runtime_home))      # nyu-xxs is cached there
     res = runner.invoke(app, ["check", str(bare_model), "--weights", "nyu-xxs"])
     assert res.exit_code == 0, res.output
-    assert "METER-xxs (nyu) 192x256 fp32, opset ?, weights nyu-xxs" in res.output and "gate PASSED" in res.output
+    assert "METER-xxs (nyu) 192x256 fp32, opset 13, weights nyu-xxs" in res.output and "gate PASSED" in res.output
     assert "note: %s has no model card: compared as the official nyu-xxs model" % bare_model in res.output
 
 

@@ -34,7 +34,7 @@ def _run(*args):
 
 
 @pytest.mark.parametrize("args,msg", [
-    (["info", "--variant", "xl"], "xl"),
+    (["info", "--variant", "xl"], "Invalid value for '--variant' / '-v': 'xl' is not one of 'xxs', 'xs', 's'."),
     (["info", "--variant", "xxs", "--input-size", "200x250"], "nearest valid"),
     (["info", "--variant", "xxs", "--input-size", "big"], "is not HxW"),
 ])

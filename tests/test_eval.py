@@ -412,3 +412,13 @@ def test_nan_predictions_are_counted_and_reported(capsys):
     rep.protocol.update({"data": str(ICL), "format": "icl"})
     print_report(rep)
     assert "note: %s" % note in capsys.readouterr().out.splitlines()
+
+
+def test_a_crop_of_the_other_dataset_is_noted(nyu_onnx):
+    # --crop eigen is Eigen et al.'s KITTI crop; on an NYU-card model that is most likely a slip.
+    args = ["eval", "--data", str(ICL), "--format", "icl", "--model", str(nyu_onnx), "--threads", "1", "--json",
+            "--limit", "2"]
+    rep = json.loads(runner.invoke(app, args + ["--crop", "eigen"]).stdout)
+    assert rep["protocol"]["crop"] == "eigen" and rep["notes"] == [
+        "--crop eigen is a KITTI crop, and this model has the nyu card: is that the crop you meant?"]
+    assert json.loads(runner.invoke(app, args + ["--crop", "nyu"]).stdout)["notes"] == []

@@ -94,8 +94,14 @@ def test_select_providers_keeps_the_order_and_skips_the_unavailable():
     with pytest.raises(BackendUnavailableError) as exc:
         select_providers([TRT, CUDA], [CPU])
     assert str(exc.value) == ("none of the onnxruntime providers tensorrt, cuda is available here (available: cpu): "
-                              "pass one of those, or on a Jetson install the onnxruntime-gpu wheel for JetPack (see "
+                              "pass that one, or on a Jetson install the onnxruntime-gpu wheel for JetPack (see "
                               "Dockerfile.jetson)")
+    # Only what --provider takes is offered (not onnxruntime's other providers, e.g. Azure's), in
+    # the same words as the unknown-name error; one provider reads as one.
+    with pytest.raises(BackendUnavailableError) as exc:
+        select_providers([CUDA], ["AzureExecutionProvider", CUDA.replace("CUDA", "ROCm"), CPU])
+    assert str(exc.value).startswith("the onnxruntime provider cuda is not available here (available: cpu): "
+                                     "pass that one, or")
 
 
 @pytest.mark.skipif(CUDA in ort.get_available_providers(), reason="needs a host without CUDA")
@@ -113,9 +119,11 @@ def test_a_list_with_unavailable_providers_falls_back_with_one_note(tmp_path, ca
     assert r.infer({"image": x})["depth"].shape == (1, 1, 64, 64)
     assert OnnxRuntimeRunner(m, providers=["cpu"]).provider_note is None  # nothing skipped
     for names in (["tensorrt", "cuda"], ["cuda"]):  # none of them here: refused up front and by the runner
-        with pytest.raises(BackendUnavailableError, match="none of the onnxruntime providers"):
+        with pytest.raises(BackendUnavailableError, match="(none of the onnxruntime providers|the onnxruntime "
+                                                          "provider cuda is not)"):
             check_providers(names)
-        with pytest.raises(BackendUnavailableError, match="none of the onnxruntime providers"):
+        with pytest.raises(BackendUnavailableError, match="(none of the onnxruntime providers|the onnxruntime "
+                                                          "provider cuda is not)"):
             OnnxRuntimeRunner(m, providers=names)
 
 

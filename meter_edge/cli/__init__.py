@@ -83,7 +83,9 @@ def main() -> None:
             ctx = getattr(exc, "ctx", None)
             hint = " (see `%s --help`)" % ctx.command_path if ctx is not None else ""
             # One line: click puts each choice of a missing option on its own line.
-            sys.stderr.write("error: %s%s\n" % (" ".join(exc.format_message().split()), hint))
+            # click's enum choices word a bad value "Value error, 'x' is not one of ...".
+            message = " ".join(exc.format_message().split()).replace(": Value error, ", ": ")
+            sys.stderr.write("error: %s%s\n" % (message, hint))
             sys.exit(exc.exit_code)
         if _is_a(exc, "Abort"):
             sys.stderr.write("error: aborted\n")

@@ -53,14 +53,15 @@ def register(app: typer.Typer) -> None:
                                                  "(default: the card's, 192x256 NYU, 192x636 KITTI)."),
         median_scaling: bool = typer.Option(False, "--median-scaling", help="Scale each prediction by "
                                             "median(gt) / median(pred) first."),
-        crop: Optional[Crop] = typer.Option(None, "--crop", help="Evaluation crop (default: garg for kitti, nyu for "
-                                            "nyu-mat/nyu-csv, else none)."),
+        crop: Optional[Crop] = typer.Option(None, "--crop", help="Evaluation crop: garg or eigen (Garg's or Eigen's "
+                                            "KITTI crop), nyu (Eigen's NYU crop), none (default: garg for kitti, "
+                                            "nyu for nyu-mat/nyu-csv, else none)."),
         cap: Optional[float] = typer.Option(None, "--cap", help="Depth cap in metres (default: card's, 10 or 80)."),
         min_depth: Optional[float] = typer.Option(None, "--min-depth", help="Minimum depth in metres (default 0.001)."),
         limit: Optional[int] = typer.Option(None, "--limit", help="Evaluate only the first N images."),
         depth_scale: Optional[float] = typer.Option(None, "--depth-scale",
                                                     help="Stored depth value per metre, positive "
-                                                         "(folder/icl/redwood/tum)."),
+                                                         "(formats folder, icl, redwood, tum)."),
         list_file: Optional[Path] = typer.Option(None, "--list", help="kitti: the Eigen split file list."),
         depth_root: Optional[Path] = typer.Option(None, "--depth-root", help="kitti: ground-truth root folder."),
         indices: Optional[Path] = typer.Option(None, "--indices", help="nyu-mat: text file of the images to use, "

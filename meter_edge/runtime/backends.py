@@ -74,10 +74,13 @@ def select_providers(requested: Sequence[str], available: Sequence[str]) -> Tupl
         if full not in target:
             target.append(full)
     if not chosen:
+        usable = [provider_alias(p) for p in PROVIDER_PREFERENCE if p in available]  # what --provider takes
         raise BackendUnavailableError(
-            "none of the onnxruntime providers %s is available here (available: %s): pass one of those, or on "
-            "a Jetson install the onnxruntime-gpu wheel for JetPack (see Dockerfile.jetson)"
-            % (", ".join(provider_alias(p) for p in skipped), ", ".join(provider_alias(p) for p in available)))
+            "%s available here (available: %s): pass %s, or on a Jetson install the onnxruntime-gpu wheel for "
+            "JetPack (see Dockerfile.jetson)"
+            % ("the onnxruntime provider %s is not" % provider_alias(skipped[0]) if len(skipped) == 1 else
+               "none of the onnxruntime providers %s is" % ", ".join(provider_alias(p) for p in skipped),
+               ", ".join(usable) or "none", "one of those" if len(usable) > 1 else "that one"))
     if CPU_EP not in chosen and CPU_EP in available:
         chosen.append(CPU_EP)
     return chosen, skipped
