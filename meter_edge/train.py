@@ -101,10 +101,11 @@ class TrainConfig:
     in a new run and the stored value of the run being resumed with ``resume`` (see
     :func:`resolve_config`, which fills them in).
 
-    dataset: the card ("nyu": standardized input, cm; "kitti": x/255, dm); default the card of
-    ``weights`` where they have one (an official checkpoint, or one `meter-edge train` wrote a card
-    for), else from the format (kitti for "kitti", nyu otherwise); one that differs from the
-    weights' card is allowed (transfer learning) and noted. input_size: default the weights'
+    dataset: the card ("nyu": standardized input, cm; "kitti": x/255, dm); default from the format
+    (kitti for "kitti", nyu otherwise), which must then be the card of ``weights`` where they have
+    one (an official checkpoint, or one `meter-edge train` wrote a card for): weights of another
+    card need an explicit dataset; one that differs from the weights' card is allowed (transfer
+    learning) and noted. input_size: default the weights'
     card's, else the card's. val_data/val_format: a separate validation set;
     otherwise ``val_fraction`` of the data is held out (None: 0.1; 0: validate on the training
     pairs, unaugmented). batch_size is global (split across DDP processes). resume continues the
@@ -436,8 +437,8 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     # The run being resumed, before the data: an option that contradicts it costs nothing.
     cfg, state, run = _resolve_resume(cfg, variant, resume_file)
     log_file = _check_log(cfg, output, resume_file)  # a resume's default: the run's log
+    card, notes = _card_for(cfg, variant, fmt.reader.dataset, state, run)  # before the data: a refusal costs nothing
     data = open_dataset(cfg.data, fmt.name, **cfg.dataset_options)
-    card, notes = _card_for(cfg, variant, data, state, run)
     train_idx, val_data = _split_data(cfg, data, fmt.name, card, notes)
     procs = _start_processes(cfg)
     progress = None  # type: Optional[_Progress]
@@ -531,16 +532,24 @@ def _resolve_resume(cfg: TrainConfig, variant: str, resume_file: Path
     return cfg, state, run
 
 
-def _card_for(cfg: TrainConfig, variant: str, data: DepthDataset, state: Optional[Dict[str, Any]],
+def _card_for(cfg: TrainConfig, variant: str, data_dataset: str, state: Optional[Dict[str, Any]],
               run: Optional[Dict[str, Any]]) -> Tuple[ModelCard, List[str]]:
     """The card the run trains for, checked against the run being resumed, and its notes.
 
-    The dataset (card) is --dataset, else the --weights' own card's (:func:`weights_card`), else
-    the data format's; the input size --input-size, else the weights' card's when the run keeps
-    their dataset, else the dataset's. A --dataset other than the weights' card is transfer
-    learning: allowed, with a note saying what changes (normalization, output unit, size)."""
+    ``data_dataset`` is the data format's dataset (its reader's ``dataset``). The dataset (card)
+    is --dataset, else the one the --weights' own card (:func:`weights_card`) and the data format
+    agree on, else the data format's: weights with a card of another dataset than the format's,
+    without --dataset, are refused (UsageError), never a silent switch of card. The input size is
+    --input-size, else the weights' card's when the run keeps their dataset, else the dataset's.
+    A --dataset other than the weights' card is transfer learning: allowed, with a note saying
+    what changes (normalization, output unit, size)."""
     own = weights_card(cfg.weights, variant)
-    dataset_name = get_dataset(cfg.dataset or (own.dataset if own is not None else data.dataset)).name
+    data_dataset = get_dataset(data_dataset).name
+    if cfg.dataset is None and own is not None and own.dataset != data_dataset:
+        raise UsageError("--weights %s are for the %s card, and --format %s data is %s's: pass --dataset %s or "
+                         "--dataset %s (the card the run trains for)"
+                         % (cfg.weights, own.dataset, cfg.format, data_dataset, own.dataset, data_dataset))
+    dataset_name = get_dataset(cfg.dataset or data_dataset).name
     card = official_card(variant, dataset_name) if variant != "test" else _test_card(dataset_name)
     keeps_own = own is not None and own.dataset == dataset_name
     size = cfg.input_size if cfg.input_size is not None else (own.input_size if keeps_own else None)

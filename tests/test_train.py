@@ -506,11 +506,30 @@ def _start(log_path):
     return [json.loads(l) for l in Path(log_path).read_text().splitlines() if '"event": "start"' in l][-1]
 
 
-def test_official_kitti_weights_train_for_the_kitti_card_without_dataset(tmp_path):
-    # redwood data (an NYU-card format): the KITTI weights keep their card, x/255 input and dm output.
+def test_weights_of_another_card_than_the_data_format_need_dataset(tmp_path, monkeypatch):
+    # redwood data (an NYU-card format) and the KITTI weights: which card is meant is not guessed.
+    import meter_edge.train as train_mod
+
+    with monkeypatch.context() as m:                  # refused before the data is opened
+        m.setattr(train_mod, "open_dataset", lambda *a, **k: pytest.fail("opened the data before refusing"))
+        with pytest.raises(UsageError) as exc:
+            train(_cfg(tmp_path / "k.pt", variant="xxs", weights=str(KITTI_XXS), epochs=1, input_size=None))
+    assert str(exc.value) == ("--weights %s are for the kitti card, and --format redwood data is nyu's: pass "
+                              "--dataset kitti or --dataset nyu (the card the run trains for)" % KITTI_XXS)
+    assert list(tmp_path.iterdir()) == []
+    r = _train_cli(REDWOOD, tmp_path / "k.pt", "--weights", "kitti-xxs", fmt="redwood")
+    assert r.exit_code == 2 and r.stderr == (
+        "error: --weights kitti-xxs are for the kitti card, and --format redwood data is nyu's: pass --dataset kitti "
+        "or --dataset nyu (the card the run trains for)\n"), r.output
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_official_kitti_weights_train_for_the_kitti_card_with_dataset_kitti(tmp_path):
+    # redwood data (an NYU-card format), --dataset kitti: the KITTI weights keep their card, x/255
+    # input and dm output, without a note.
     from meter_edge.train import default_output
 
-    r = train(_cfg(tmp_path / "k.pt", variant="xxs", weights=str(KITTI_XXS), epochs=1, lr=1e-4))
+    r = train(_cfg(tmp_path / "k.pt", variant="xxs", weights=str(KITTI_XXS), dataset="kitti", epochs=1, lr=1e-4))
     assert (r.card.dataset, r.card.normalization, r.card.output_unit, r.card.depth_cap_m) == ("kitti", "unit", "dm", 80)
     assert r.card.input_size == (64, 64) and r.notes == []
     start = _start(r.log_path)
@@ -523,9 +542,14 @@ def test_official_kitti_weights_train_for_the_kitti_card_without_dataset(tmp_pat
 
 def test_a_carded_checkpoint_fine_tunes_at_its_card_and_size(tmp_path):
     first = train(_cfg(tmp_path / "a.pt", dataset="kitti", input_size=(64, 128), epochs=1))
-    tuned = train(_cfg(tmp_path / "b.pt", weights=str(first.output), input_size=None, epochs=1))
+    tuned = train(_cfg(tmp_path / "b.pt", weights=str(first.output), dataset="kitti", input_size=None, epochs=1))
     assert (tuned.card.dataset, tuned.card.input_size, tuned.card.output_unit) == ("kitti", (64, 128), "dm")
     assert tuned.history[0]["samples"] == 5 and tuned.notes == []
+    # A card of the data format's dataset (redwood: nyu) needs no --dataset: its card and size are kept.
+    nyu = train(_cfg(tmp_path / "c.pt", input_size=(64, 128), epochs=1))
+    tuned = train(_cfg(tmp_path / "d.pt", weights=str(nyu.output), input_size=None, epochs=1))
+    assert (tuned.card.dataset, tuned.card.input_size, tuned.card.output_unit) == ("nyu", (64, 128), "cm")
+    assert tuned.notes == []
 
 
 def test_a_dataset_other_than_the_weights_card_is_noted(tmp_path):
@@ -544,7 +568,7 @@ def test_a_dataset_other_than_the_weights_card_is_noted(tmp_path):
     from meter_edge.train import _card_for
 
     card, notes = _card_for(TrainConfig(str(REDWOOD), "redwood", "xxs", str(out), dataset="nyu",
-                                        weights=str(KITTI_XXS)), "xxs", _open(REDWOOD, "redwood"), None, None)
+                                        weights=str(KITTI_XXS)), "xxs", _open(REDWOOD, "redwood").dataset, None, None)
     assert card.input_size == (192, 256) and card.dataset == "nyu"
     assert notes == [note % "192x256"]
 

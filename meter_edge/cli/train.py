@@ -35,9 +35,10 @@ HELP = (
     "Train or fine-tune METER with the paper's recipe: AdamW (0.9/0.999, wd 0.01), lr x0.1 every 20 "
     "epochs, the balanced loss (" + _loss_weights_help() + "), the default + shifting-strategy "
     "augmentation, validation with the paper's metrics every epoch (crop, as eval: " + _crops_help() + ").\n\n"
-    "The card (input normalization, output unit, input size) is --dataset's, else the --weights' own (an "
-    "official checkpoint, or one train wrote a card for), else the data format's; a --dataset other than the "
-    "weights' fine-tunes them for another card (noted).\n\n"
+    "The card (input normalization, output unit, input size) is --dataset's, else the data format's; --weights "
+    "with a card of their own (an official checkpoint, or one train wrote a card for) of another dataset than "
+    "the format's need --dataset; a --dataset other than the weights' fine-tunes them for another card "
+    "(noted).\n\n"
     "The best epoch (lowest validation RMSE) is kept at --output as a plain state dict in the "
     "official layout (loads in every meter-edge command and the authors' code), with its model card "
     "in OUTPUT.card.json (the dataset, input size and units it was trained for: export, check and eval "
@@ -63,8 +64,9 @@ def register(app: typer.Typer) -> None:
         format: Format = typer.Option(..., "--format", "-f", help="Dataset format."),
         variant: c.Variant = typer.Option(..., "--variant", "-v", help="Model size."),
         dataset: Optional[c.Dataset] = typer.Option(None, "--dataset", "-d", help="Card: nyu (cm, standardized "
-                                                    "input) or kitti (dm, x/255); default the --weights' card, "
-                                                    "else from --format (on --resume the run's)."),
+                                                    "input) or kitti (dm, x/255); default from --format (needed "
+                                                    "when the --weights' card is another; on --resume the "
+                                                    "run's)."),
         epochs: int = typer.Option(60, "--epochs", help="Epochs in all, resumed ones included (the paper: 60)."),
         batch_size: Optional[int] = typer.Option(None, "--batch-size", "-b", help="Global batch size (default "
                                                  "128, the paper's; on --resume the run's)."),
