@@ -502,8 +502,14 @@ def _interrupted(cfg: TrainConfig, resume_file: Path, saved_epoch: int) -> Train
     if saved_epoch <= 0:
         return TrainingInterrupted("interrupted before the first epoch was saved: nothing of this run was kept; "
                                    "run the command again")
-    return TrainingInterrupted("interrupted after epoch %d of %d (saved in %s): continue with the same command and "
-                               "--resume, from epoch %d" % (saved_epoch, cfg.epochs, resume_file, saved_epoch + 1))
+    # --resume refuses --weights and --overwrite: the advice names what to drop.
+    if cfg.weights or cfg.overwrite:
+        how = "with --resume%s%s" % (" instead of --weights %s" % cfg.weights if cfg.weights else "",
+                                     ", without --overwrite" if cfg.overwrite else "")
+    else:
+        how = "and --resume"
+    return TrainingInterrupted("interrupted after epoch %d of %d (saved in %s): continue with the same command %s, "
+                               "from epoch %d" % (saved_epoch, cfg.epochs, resume_file, how, saved_epoch + 1))
 
 
 @contextlib.contextmanager

@@ -701,6 +701,15 @@ def test_an_interrupted_run_says_how_to_continue(tmp_path):
                               "--resume, from epoch 2" % (tmp_path / "i.pt.resume"))
     r = train(_cfg(tmp_path / "i.pt", epochs=3, resume=True))
     assert [h["epoch"] for h in r.history] == [2, 3]
+    # --resume refuses --weights and --overwrite: the advice says to drop them.
+    with pytest.raises(TrainingInterrupted) as exc:
+        train(_cfg(tmp_path / "i.pt", epochs=3, overwrite=True, weights=str(r.output)), on_step=stop_at(2))
+    assert str(exc.value) == ("interrupted after epoch 1 of 3 (saved in %s): continue with the same command with "
+                              "--resume instead of --weights %s, without --overwrite, from epoch 2"
+                              % (tmp_path / "i.pt.resume", r.output))
+    with pytest.raises(TrainingInterrupted) as exc:
+        train(_cfg(tmp_path / "i.pt", epochs=3, overwrite=True), on_step=stop_at(2))
+    assert str(exc.value).endswith("continue with the same command with --resume, without --overwrite, from epoch 2")
 
 
 def test_the_cli_prints_the_interruption_line(tmp_path, monkeypatch):
@@ -746,6 +755,8 @@ def test_train_help_names_the_loss_weights_and_validation_crops():
     assert "the balanced loss (lambda1 0.5, lambda2 = lambda3 = 100 for cm (nyu), 10 for dm (kitti))" in text
     assert "(crop, as eval: nyu for nyu-mat, nyu-csv; garg for kitti; none for folder, icl, redwood, tum, sun, " \
            "nyu-raw)" in text
+    assert "After Ctrl-C, the same command with --resume (instead of --weights, and without --overwrite) " \
+           "continues from the next epoch." in text
 
 
 def test_training_counts_the_depth_evaluation_counts(tmp_path):
