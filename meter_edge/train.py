@@ -51,7 +51,8 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from ._version import __version__
 from .atomic import atomic_path, check_output_file, temp_path_for, write_text_atomic
 from .augment import NO_AUGMENT, AugmentConfig, augment, make_rng
-from .cards import ModelCard, card_for_weights, checkpoint_card_path, get_dataset, official_card, weights_have_card
+from .cards import (DATASETS, ModelCard, card_for_weights, checkpoint_card_path, get_dataset, official_card,
+                    weights_have_card)
 from .checkpoints import load_checkpoint, load_safely, load_weights_into
 from .datasets import DepthDataset, get_format, open_dataset
 from .errors import CheckpointError, DataError, MeterEdgeError, OutputError, UsageError
@@ -171,6 +172,22 @@ def default_output(variant: str, dataset: Optional[str], fmt: str, weights: Opti
     the others), as :func:`train` takes it."""
     own = weights_card(weights, variant) if weights else None
     return Path("meter_%s_%s.pt" % (variant, dataset or (own.dataset if own else get_format(fmt).reader.dataset)))
+
+
+def resume_output(variant: str, fmt: str) -> Path:
+    """The --output of the run a --resume without --output continues: the one default output name
+    (:func:`default_output`, of each dataset in ``cards.DATASETS``) that has a resume file; a run
+    started with --weights of another card than the format's is under that card's name. Raises
+    CheckpointError when none has one, UsageError when several do (both: pass --output)."""
+    names = [default_output(variant, d, fmt) for d in DATASETS]
+    found = [p for p in names if resume_path_for(p).is_file()]
+    if len(found) == 1:
+        return found[0]
+    if not found:
+        raise CheckpointError("no resume file (looked for %s): pass --output of the run to continue"
+                              % ", ".join(str(resume_path_for(p)) for p in names))
+    raise UsageError("several resume files (%s): pass --output of the run to continue"
+                     % ", ".join(str(resume_path_for(p)) for p in found))
 
 
 def weights_card(weights: Optional[str], variant: Optional[str] = None) -> Optional[ModelCard]:

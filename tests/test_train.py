@@ -347,6 +347,31 @@ def test_resume_errors_and_existing_output(xxs_checkpoint, tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_resume_without_output_finds_the_run_by_its_default_name(tmp_path, monkeypatch):
+    # A run started with --weights kitti-xxs --dataset kitti on redwood data is saved under
+    # meter_xxs_kitti.pt; --resume (no --weights, no --output) finds it there, not under nyu's name.
+    monkeypatch.chdir(tmp_path)
+    resume = ["train", "--data", str(REDWOOD), "--format", "redwood", "--variant", "xxs", "--epochs", "2",
+              "--resume", "--quiet"]
+    r = runner.invoke(app, resume)
+    assert r.exit_code == 2 and r.stderr == ("error: no resume file (looked for meter_xxs_nyu.pt.resume, "
+                                             "meter_xxs_kitti.pt.resume): pass --output of the run to continue\n")
+    r = runner.invoke(app, ["train", "--data", str(REDWOOD), "--format", "redwood", "--variant", "xxs", "--weights",
+                            str(KITTI_XXS), "--dataset", "kitti", "--input-size", "64x64", "--epochs", "1", "-b", "5",
+                            "--val-fraction", "0", "--lr", "1e-4", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["meter_xxs_kitti.pt", "meter_xxs_kitti.pt.card.json",
+                                                          "meter_xxs_kitti.pt.log.jsonl", "meter_xxs_kitti.pt.resume"]
+    r = runner.invoke(app, resume + ["--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["output"] == "meter_xxs_kitti.pt" and json.loads(r.stdout)["epochs_run"] == 1
+    assert _start("meter_xxs_kitti.pt.log.jsonl")["start_epoch"] == 2
+    (tmp_path / "meter_xxs_nyu.pt.resume").write_bytes(b"")         # two runs: which one is not guessed
+    r = runner.invoke(app, resume)
+    assert r.exit_code == 2 and r.stderr == ("error: several resume files (meter_xxs_nyu.pt.resume, "
+                                             "meter_xxs_kitti.pt.resume): pass --output of the run to continue\n")
+
+
 def test_resume_refuses_options_that_differ_from_the_run(tmp_path, monkeypatch):
     # The run: a card (nyu, 64x64), lr 5e-3 x0.1 every epoch, batch 2, a 0.2 hold-out, no augmentation.
     out = tmp_path / "run.pt"

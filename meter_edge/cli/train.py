@@ -77,7 +77,8 @@ def register(app: typer.Typer) -> None:
                                               "(default 20; on --resume the run's)."),
         weights: Optional[str] = typer.Option(None, "--weights", "-w", help="Initial weights: path or official name."),
         output: Optional[Path] = typer.Option(None, "--output", "-o",
-                                              help="Best checkpoint (default meter_VARIANT_DATASET.pt)."),
+                                              help="Best checkpoint (default meter_VARIANT_DATASET.pt; on "
+                                                   "--resume the one such name with a resume file)."),
         resume: bool = typer.Option(False, "--resume", help="Continue from OUTPUT.resume (appends to the log)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Start over even if OUTPUT, OUTPUT.resume or "
                                        "the log exist (not with --resume); they are replaced at the new run's "
@@ -110,10 +111,15 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress output."),
     ) -> None:
         from ..sizes import parse_input_size
-        from ..train import TrainConfig, TrainingInterrupted, default_output, train
+        from ..train import TrainConfig, TrainingInterrupted, default_output, resume_output, train
 
         fmt = c.enum_value(format)
-        out = output or default_output(c.enum_value(variant), c.enum_value(dataset), fmt, weights)
+        if output is not None:
+            out = output
+        elif resume and not overwrite and not weights:  # (with them, train refuses the contradiction)
+            out = resume_output(c.enum_value(variant), fmt)
+        else:
+            out = default_output(c.enum_value(variant), c.enum_value(dataset), fmt, weights)
         cfg = TrainConfig(
             data=str(data), format=fmt, variant=c.enum_value(variant), output=str(out),
             dataset=c.enum_value(dataset), epochs=epochs, batch_size=batch_size, lr=lr, lr_step_epochs=lr_step,
