@@ -275,10 +275,18 @@ def save_atomic(obj: Any, path: Union[str, Path]) -> None:
 
     Saved through a file object, so the archive's records are named "archive/..." rather than
     after the random temporary name: the same weights give the same bytes, and the same sha256
-    on the card, whatever run wrote them."""
+    on the card, whatever run wrote them. A write that fails (a full disk: torch's RuntimeError
+    "[enforce fail at inline_container.cc...] unexpected pos", or an OSError) is an OutputError
+    naming ``path``; the temporary file is removed."""
     with atomic_path(path) as tmp:
-        with open(str(tmp), "wb") as f:
-            torch.save(obj, f)
+        try:
+            with open(str(tmp), "wb") as f:
+                torch.save(obj, f)
+        except (RuntimeError, OSError) as exc:
+            lines = str(exc).strip().splitlines()
+            why = (exc.strerror if isinstance(exc, OSError) else None) or (lines[0] if lines else type(exc).__name__)
+            raise OutputError("cannot write %s (%s): is the disk full? free space or choose another output folder"
+                              % (path, why)) from None
 
 
 def load_resume_state(path: Union[str, Path], variant: str) -> Dict[str, Any]:

@@ -522,6 +522,30 @@ def test_the_same_weights_save_to_the_same_bytes(tmp_path):
     assert all(torch.equal(back[k], v) for k, v in sd.items())
 
 
+def test_a_full_disk_is_one_line_naming_the_file(tmp_path, monkeypatch):
+    # torch.save on a full disk: a RuntimeError from its zip writer, after a whole epoch.
+    import meter_edge.train as train_mod
+    from meter_edge.errors import OutputError
+
+    def full(obj, f, *a, **k):
+        f.write(b"PK")
+        raise RuntimeError("[enforce fail at inline_container.cc:595] . unexpected pos 64 vs 2")
+
+    monkeypatch.setattr(train_mod.torch, "save", full)
+    with pytest.raises(OutputError) as exc:
+        train_mod.save_atomic({"w": torch.zeros(1)}, tmp_path / "a.pt")
+    assert str(exc.value) == ("cannot write %s ([enforce fail at inline_container.cc:595] . unexpected pos 64 vs 2): "
+                              "is the disk full? free space or choose another output folder" % (tmp_path / "a.pt"))
+    assert list(tmp_path.iterdir()) == []                                     # no temporary left
+    out = tmp_path / "run" / "o.pt"
+    out.parent.mkdir()
+    r = _train_cli(REDWOOD, out, "--val-fraction", "0", fmt="redwood")
+    assert r.exit_code == 2 and r.stderr == ("error: cannot write %s ([enforce fail at inline_container.cc:595] . "
+                                             "unexpected pos 64 vs 2): is the disk full? free space or choose another "
+                                             "output folder\n" % out), r.output
+    assert list(out.parent.iterdir()) == []                                   # nor a log of a run that saved nothing
+
+
 # --- the card from the weights; notes --------------------------------------------------------------
 
 KITTI_XXS = SHARED / "weights" / "build_model_best_kitti_xxs"       # the official kitti-xxs, by checksum
