@@ -540,15 +540,29 @@ def _interrupted(cfg: TrainConfig, resume_file: Path, saved_epoch: int) -> Train
 @contextlib.contextmanager
 def _collective(procs: _Procs) -> Iterator[None]:
     """Around the collective ops (DDP's parameter broadcast and gradient all-reduce, all_reduce,
-    barrier): on a rank > 0 their error once rank 0 has stopped (gloo's "connection closed by
-    peer") becomes one line, RankStoppedError; rank 0 reports the cause. Rank 0, a single process
-    and out-of-memory errors raise as they are."""
+    barrier): on a rank > 0 their error once rank 0 has stopped (:func:`_lost_peer`: gloo's
+    "connection closed by peer") becomes one line, RankStoppedError; rank 0 reports the cause.
+    Rank 0, a single process and any other error (out of memory, a bug in the forward) raise as
+    they are."""
     try:
         yield
-    except RuntimeError as exc:  # torch.distributed.DistBackendError is one
-        if procs.is_main or not procs.distributed or isinstance(exc, torch.cuda.OutOfMemoryError):
+    except RuntimeError as exc:
+        if procs.is_main or not procs.distributed or not _lost_peer(exc):
             raise
         raise RankStoppedError("rank %d stopped: rank 0 failed (see its error)" % procs.rank) from None
+
+
+LOST_PEER = ("connection closed", "connection reset", "broken pipe")  # gloo's and NCCL's words for it
+
+
+def _lost_peer(exc: RuntimeError) -> bool:
+    """Whether ``exc`` says another process of the run is gone: torch.distributed's
+    DistBackendError, or a RuntimeError whose message shows a closed or reset connection."""
+    backend_error = getattr(dist, "DistBackendError", None)
+    if backend_error is not None and isinstance(exc, backend_error):
+        return True
+    text = str(exc).lower()
+    return any(words in text for words in LOST_PEER)
 
 
 def _resolve_resume(cfg: TrainConfig, variant: str, resume_file: Path

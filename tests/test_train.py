@@ -797,6 +797,29 @@ def test_a_rank_after_rank_0_failed_stops_with_one_line(tmp_path, monkeypatch):
         assert not out.exists()
 
 
+def test_a_rank_after_rank_0_failed_knows_a_lost_peer_from_other_errors(tmp_path, monkeypatch):
+    # On rank 1: a RuntimeError that shows a lost connection is rank 0 gone (one line); any other
+    # RuntimeError in forward/backward is this rank's own and propagates as it is.
+    import meter_edge.train as train_mod
+
+    monkeypatch.setattr(train_mod, "_distribute", lambda model, procs: model)
+    monkeypatch.setattr(train_mod, "_start_processes", lambda cfg: train_mod._Procs(2, 1, 1, torch.device("cpu")))
+    for message, lost in (("[../third_party/gloo/gloo/transport/tcp/pair.cc:598] Connection reset by peer", True),
+                          ("NCCL error: unhandled system error, Broken pipe", True),
+                          ("mat1 and mat2 shapes cannot be multiplied (2x3 and 4x5)", False)):
+        def fails(self, *a, message=message, **k):
+            raise RuntimeError(message)
+
+        monkeypatch.setattr(train_mod.BalancedLoss, "forward", fails)
+        out = tmp_path / "r.pt"
+        r = _train_cli(REDWOOD, out, "--batch-size", "2", fmt="redwood")
+        if lost:
+            assert r.exit_code == 1 and r.stderr == "error: rank 1 stopped: rank 0 failed (see its error)\n", r.output
+        else:
+            assert type(r.exception) is RuntimeError and str(r.exception) == message
+        assert not out.exists()
+
+
 def test_train_help_names_the_loss_weights_and_validation_crops():
     r = runner.invoke(app, ["train", "--help"], terminal_width=200)
     text = " ".join(r.output.split())
