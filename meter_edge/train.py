@@ -27,8 +27,10 @@ card's dataset, input size, normalization, unit and cap; batch, lr schedule, opt
 validation split or set, augmentation, loss weights; a custom log) for ``resume=True``: a resume
 takes every such option it leaves out (None) from there and refuses one given with another value
 (see :func:`resolve_config`; the log may move); ``<output>.log.jsonl`` gets one JSON object per
-event. A new run writes its log under a temporary name until its first checkpoint, so one that
-fails before it leaves an earlier run's files (``overwrite``) as they were.
+event. A new run writes its log at its name from the start (``tail -f`` follows it); with
+``overwrite`` an earlier run's log is first moved to a hidden backup beside it, put back if the new
+run fails before its first checkpoint and deleted at it: such a failure leaves the earlier run's
+files as they were (and, without an earlier log, no log).
 
 Distributed: under ``torchrun`` (WORLD_SIZE > 1) training runs as DDP (gloo on CPU, NCCL on
 CUDA) with a DistributedSampler; ``batch_size`` is the global batch, split evenly across
@@ -412,9 +414,10 @@ class _Progress:
     history: List[Dict[str, Any]] = field(default_factory=list)
     saved_epoch: int = 0  # the last epoch in the resume file (0: none)
     log: Optional[IO[str]] = None
-    # A new run's log until its first checkpoint: a temporary file beside the log, renamed onto it
-    # then (None once renamed, and on resume, which appends to the log).
-    log_tmp: Optional[Path] = None
+    # A new run's log until its first checkpoint (None then, and on resume, which appends to the
+    # log), and the earlier run's log it replaced (--overwrite), kept under a hidden name until then.
+    log_new: Optional[Path] = None
+    log_backup: Optional[Path] = None
 
 
 @dataclass
@@ -450,8 +453,8 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     a folder, or its folder is missing or not writable: all checked, like the resume file's
     settings, before the data is opened), TrainingInterrupted (Ctrl-C: its message says how to
     continue), RankStoppedError (under torchrun, on a rank > 0 when rank 0 failed). A new run
-    writes its log under a temporary name until its first checkpoint: one that fails before it
-    leaves no file, and an earlier run's files (--overwrite) as they were.
+    writes its log at its name from the start; one that fails before its first checkpoint leaves
+    no file, and an earlier run's files (--overwrite; its log from a hidden backup) as they were.
     """
     _check_config(cfg)
     variant = get_variant(cfg.variant).name
@@ -476,7 +479,7 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
         ctx = _RunContext(cfg, variant, card, output, resume_file, log_file, procs, val_data,
                           _validation_crop(cfg, val_data), notes)
         if procs.is_main:
-            progress.log, progress.log_tmp = _open_log(log_file, cfg.resume)
+            progress.log, progress.log_new, progress.log_backup = _open_log(log_file, cfg.resume)
             _log(progress.log, _start_record(ctx, len(train_idx), progress.start_epoch, fit.loss_weights))
             for note in notes if on_note is not None else ():
                 on_note(note)
@@ -494,12 +497,12 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
             _log(progress.log, {"event": "end", "best_epoch": progress.best_epoch, "best_rmse_m": progress.best_metric,
                                 "output": str(output), "resume": str(resume_file)})
     except KeyboardInterrupt:
-        _drop_temporary_log(progress)
+        _undo_new_log(progress)
         saved = progress.saved_epoch if progress is not None else (int(state["epoch"]) if state else 0)
         raise _interrupted(cfg, resume_file, saved) from None
     except BaseException:
         # A new run that fails before its first checkpoint leaves nothing behind, not even a log.
-        _drop_temporary_log(progress)
+        _undo_new_log(progress)
         raise
     finally:
         if progress is not None and progress.log is not None:
@@ -510,16 +513,19 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
                        len(progress.history), progress.history, card, procs.rank, notes)
 
 
-def _drop_temporary_log(progress: Optional[_Progress]) -> None:
-    """Close and delete a new run's log that has not reached its first checkpoint."""
-    if progress is None or progress.log_tmp is None:
+def _undo_new_log(progress: Optional[_Progress]) -> None:
+    """Close and delete a new run's log that has not reached its first checkpoint, and put back
+    the earlier run's log it replaced (--overwrite)."""
+    if progress is None or progress.log_new is None:
         return
     if progress.log is not None:
         progress.log.close()
         progress.log = None
-    if progress.log_tmp.is_file():
-        progress.log_tmp.unlink()
-    progress.log_tmp = None
+    if progress.log_backup is not None:
+        os.replace(str(progress.log_backup), str(progress.log_new))
+    elif progress.log_new.is_file():
+        progress.log_new.unlink()
+    progress.log_new = progress.log_backup = None
 
 
 def _interrupted(cfg: TrainConfig, resume_file: Path, saved_epoch: int) -> TrainingInterrupted:
@@ -733,16 +739,25 @@ def _validation_crop(cfg: TrainConfig, val_data: DepthDataset) -> str:
     return cfg.val_crop if cfg.val_crop is not None else (val_data.default_crop or "none")
 
 
-def _open_log(log_file: Path, resume: bool) -> Tuple[IO[str], Optional[Path]]:
-    """(the log open for writing, its temporary name or None). On resume the log is appended to;
-    a new run writes a temporary file beside it (:func:`atomic.temp_path_for`), renamed onto it at
-    the first checkpoint (:func:`_finish_epoch`), so that until then an earlier run's log stays."""
+def _open_log(log_file: Path, resume: bool) -> Tuple[IO[str], Optional[Path], Optional[Path]]:
+    """(the log open for writing; ``log_file`` in a new run, else None; the backup of the earlier
+    run's log it replaces, else None). On resume the log is appended to. A new run writes
+    ``log_file`` from the start; an earlier log there (--overwrite) is first renamed to a hidden
+    name beside it (:func:`atomic.temp_path_for`), deleted at the first checkpoint
+    (:func:`_finish_epoch`) or put back if the run fails before it (:func:`_undo_new_log`)."""
+    backup = None  # type: Optional[Path]
     try:
         if resume:
-            return open(str(log_file), "a"), None
-        tmp = temp_path_for(log_file)
-        return open(str(tmp), "w"), tmp
+            return open(str(log_file), "a"), None, None
+        if log_file.is_file():
+            backup = temp_path_for(log_file)
+            os.replace(str(log_file), str(backup))
+        return open(str(log_file), "w"), log_file, backup
     except OSError as exc:
+        if backup is not None and backup.is_file() and not log_file.exists():
+            os.replace(str(backup), str(log_file))
+        elif backup is not None and backup.is_file():
+            backup.unlink()  # (temp_path_for made it; the rename failed)
         raise OutputError("cannot write the log %s (%s): choose another --log"
                           % (log_file, exc.strerror or exc)) from None
 
@@ -810,9 +825,10 @@ def _finish_epoch(ctx: _RunContext, fit: _Fit, progress: _Progress, epoch: int, 
         _save_best(fit.model, card, ctx.output)
     _save_resume(ctx, fit, progress, epoch)
     progress.saved_epoch = epoch
-    if progress.log_tmp is not None:  # the first checkpoint of a new run: its log takes the log's name
-        os.replace(str(progress.log_tmp), str(ctx.log_file))
-        progress.log_tmp = None
+    if progress.log_new is not None:  # the first checkpoint of a new run: the earlier run's log goes
+        if progress.log_backup is not None and progress.log_backup.is_file():
+            progress.log_backup.unlink()
+        progress.log_new = progress.log_backup = None
     record = {"event": "epoch", "epoch": epoch, **trained,
               "val": {k: report.mean[k] for k in ("rmse_m", "rel", "delta1", "delta2", "delta3",
                                                    "rmse_log", "log10")},

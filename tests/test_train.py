@@ -695,19 +695,36 @@ def test_a_failed_overwrite_run_leaves_the_previous_run_intact(tmp_path):
     with pytest.raises(UsageError, match="training diverged"):
         train(_cfg(out, epochs=1, lr=1e6, overwrite=True))
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before      # the old log too, no temporary
-    # A new run writes its log beside the old one until its first checkpoint, then replaces it.
-    seen = []
+    # A new run writes its log at its name from the start (tail -f follows it), the old one kept
+    # under a hidden name beside it until the first checkpoint, then deleted.
+    seen = {}
 
     def on_step(s):
         if s["epoch"] == 1 and s["step"] == 1:
-            seen.extend(sorted(p.name for p in tmp_path.iterdir()))
+            seen["names"] = sorted(p.name for p in tmp_path.iterdir())
+            seen["log"] = (tmp_path / "o.pt.log.jsonl").read_text()
 
     r = train(_cfg(out, epochs=1, overwrite=True, seed=1), on_step=on_step)
-    temps = [n for n in seen if n not in before]
-    assert len(temps) == 1 and re.fullmatch(r"\.o\.pt\.log\.\w+\.part\.jsonl", temps[0]), seen
+    backups = [n for n in seen["names"] if n not in before]
+    assert len(backups) == 1 and re.fullmatch(r"\.o\.pt\.log\.\w+\.part\.jsonl", backups[0]), seen
+    assert [json.loads(l)["event"] for l in seen["log"].splitlines()] == ["start"]       # the new run's, in epoch 1
     assert (tmp_path / "o.pt.log.jsonl").read_bytes() != before["o.pt.log.jsonl"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before)                  # no backup left
     assert [json.loads(l)["event"] for l in r.log_path.read_text().splitlines()] == ["start", "epoch", "end"]
+
+
+def test_a_new_run_logs_at_the_final_name_from_its_first_epoch(tmp_path):
+    out = tmp_path / "n.pt"
+    seen = []
+
+    def on_step(s):
+        if s["step"] == 1:
+            seen.append((s["epoch"], sorted(p.name for p in tmp_path.iterdir()),
+                         [json.loads(l)["event"] for l in (tmp_path / "n.pt.log.jsonl").read_text().splitlines()]))
+
+    train(_cfg(out, epochs=2), on_step=on_step)
+    assert seen == [(1, ["n.pt.log.jsonl"], ["start"]),
+                    (2, ["n.pt", "n.pt.card.json", "n.pt.log.jsonl", "n.pt.resume"], ["start", "epoch"])]
 
 
 def test_divergence_names_the_stepped_lr(tmp_path, monkeypatch):
