@@ -27,8 +27,10 @@ card's dataset, input size, normalization, unit and cap; batch, lr schedule, opt
 validation split or set, augmentation, loss weights; a custom log) for ``resume=True``: a resume
 takes every such option it leaves out (None) from there and refuses one given with another value
 (see :func:`resolve_config`; the log may move); ``<output>.log.jsonl`` gets one JSON object per
-event. A new run writes its log under a temporary name until its first checkpoint, so one that
-fails before it leaves an earlier run's files (``overwrite``) as they were.
+event. A new run writes its log at its name from the start (``tail -f`` follows it); with
+``overwrite`` an earlier run's log is first moved to a hidden backup beside it, put back if the new
+run fails before its first checkpoint and deleted at it: such a failure leaves the earlier run's
+files as they were (and, without an earlier log, no log).
 
 Distributed: under ``torchrun`` (WORLD_SIZE > 1) training runs as DDP (gloo on CPU, NCCL on
 CUDA) with a DistributedSampler; ``batch_size`` is the global batch, split evenly across
@@ -51,7 +53,8 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from ._version import __version__
 from .atomic import atomic_path, check_output_file, temp_path_for, write_text_atomic
 from .augment import NO_AUGMENT, AugmentConfig, augment, make_rng
-from .cards import ModelCard, card_for_weights, checkpoint_card_path, get_dataset, official_card, weights_have_card
+from .cards import (DATASETS, ModelCard, card_for_weights, checkpoint_card_path, get_dataset, official_card,
+                    weights_have_card)
 from .checkpoints import load_checkpoint, load_safely, load_weights_into
 from .datasets import DepthDataset, get_format, open_dataset
 from .errors import CheckpointError, DataError, MeterEdgeError, OutputError, UsageError
@@ -101,10 +104,11 @@ class TrainConfig:
     in a new run and the stored value of the run being resumed with ``resume`` (see
     :func:`resolve_config`, which fills them in).
 
-    dataset: the card ("nyu": standardized input, cm; "kitti": x/255, dm); default the card of
-    ``weights`` where they have one (an official checkpoint, or one `meter-edge train` wrote a card
-    for), else from the format (kitti for "kitti", nyu otherwise); one that differs from the
-    weights' card is allowed (transfer learning) and noted. input_size: default the weights'
+    dataset: the card ("nyu": standardized input, cm; "kitti": x/255, dm); default from the format
+    (kitti for "kitti", nyu otherwise), which must then be the card of ``weights`` where they have
+    one (an official checkpoint, or one `meter-edge train` wrote a card for): weights of another
+    card need an explicit dataset; one that differs from the weights' card is allowed (transfer
+    learning) and noted. input_size: default the weights'
     card's, else the card's. val_data/val_format: a separate validation set;
     otherwise ``val_fraction`` of the data is held out (None: 0.1; 0: validate on the training
     pairs, unaugmented). batch_size is global (split across DDP processes). resume continues the
@@ -170,6 +174,22 @@ def default_output(variant: str, dataset: Optional[str], fmt: str, weights: Opti
     the others), as :func:`train` takes it."""
     own = weights_card(weights, variant) if weights else None
     return Path("meter_%s_%s.pt" % (variant, dataset or (own.dataset if own else get_format(fmt).reader.dataset)))
+
+
+def resume_output(variant: str, fmt: str) -> Path:
+    """The --output of the run a --resume without --output continues: the one default output name
+    (:func:`default_output`, of each dataset in ``cards.DATASETS``) that has a resume file; a run
+    started with --weights of another card than the format's is under that card's name. Raises
+    CheckpointError when none has one, UsageError when several do (both: pass --output)."""
+    names = [default_output(variant, d, fmt) for d in DATASETS]
+    found = [p for p in names if resume_path_for(p).is_file()]
+    if len(found) == 1:
+        return found[0]
+    if not found:
+        raise CheckpointError("no resume file (looked for %s): pass --output of the run to continue"
+                              % ", ".join(str(resume_path_for(p)) for p in names))
+    raise UsageError("several resume files (%s): pass --output of the run to continue"
+                     % ", ".join(str(resume_path_for(p)) for p in found))
 
 
 def weights_card(weights: Optional[str], variant: Optional[str] = None) -> Optional[ModelCard]:
@@ -257,10 +277,18 @@ def save_atomic(obj: Any, path: Union[str, Path]) -> None:
 
     Saved through a file object, so the archive's records are named "archive/..." rather than
     after the random temporary name: the same weights give the same bytes, and the same sha256
-    on the card, whatever run wrote them."""
+    on the card, whatever run wrote them. A write that fails (a full disk: torch's RuntimeError
+    "[enforce fail at inline_container.cc...] unexpected pos", or an OSError) is an OutputError
+    naming ``path``; the temporary file is removed."""
     with atomic_path(path) as tmp:
-        with open(str(tmp), "wb") as f:
-            torch.save(obj, f)
+        try:
+            with open(str(tmp), "wb") as f:
+                torch.save(obj, f)
+        except (RuntimeError, OSError) as exc:
+            lines = str(exc).strip().splitlines()
+            why = (exc.strerror if isinstance(exc, OSError) else None) or (lines[0] if lines else type(exc).__name__)
+            raise OutputError("cannot write %s (%s): is the disk full? free space or choose another output folder"
+                              % (path, why)) from None
 
 
 def load_resume_state(path: Union[str, Path], variant: str) -> Dict[str, Any]:
@@ -386,9 +414,10 @@ class _Progress:
     history: List[Dict[str, Any]] = field(default_factory=list)
     saved_epoch: int = 0  # the last epoch in the resume file (0: none)
     log: Optional[IO[str]] = None
-    # A new run's log until its first checkpoint: a temporary file beside the log, renamed onto it
-    # then (None once renamed, and on resume, which appends to the log).
-    log_tmp: Optional[Path] = None
+    # A new run's log until its first checkpoint (None then, and on resume, which appends to the
+    # log), and the earlier run's log it replaced (--overwrite), kept under a hidden name until then.
+    log_new: Optional[Path] = None
+    log_backup: Optional[Path] = None
 
 
 @dataclass
@@ -424,8 +453,8 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     a folder, or its folder is missing or not writable: all checked, like the resume file's
     settings, before the data is opened), TrainingInterrupted (Ctrl-C: its message says how to
     continue), RankStoppedError (under torchrun, on a rank > 0 when rank 0 failed). A new run
-    writes its log under a temporary name until its first checkpoint: one that fails before it
-    leaves no file, and an earlier run's files (--overwrite) as they were.
+    writes its log at its name from the start; one that fails before its first checkpoint leaves
+    no file, and an earlier run's files (--overwrite; its log from a hidden backup) as they were.
     """
     _check_config(cfg)
     variant = get_variant(cfg.variant).name
@@ -436,8 +465,8 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     # The run being resumed, before the data: an option that contradicts it costs nothing.
     cfg, state, run = _resolve_resume(cfg, variant, resume_file)
     log_file = _check_log(cfg, output, resume_file)  # a resume's default: the run's log
+    card, notes = _card_for(cfg, variant, fmt.reader.dataset, state, run)  # before the data: a refusal costs nothing
     data = open_dataset(cfg.data, fmt.name, **cfg.dataset_options)
-    card, notes = _card_for(cfg, variant, data, state, run)
     train_idx, val_data = _split_data(cfg, data, fmt.name, card, notes)
     procs = _start_processes(cfg)
     progress = None  # type: Optional[_Progress]
@@ -450,7 +479,7 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
         ctx = _RunContext(cfg, variant, card, output, resume_file, log_file, procs, val_data,
                           _validation_crop(cfg, val_data), notes)
         if procs.is_main:
-            progress.log, progress.log_tmp = _open_log(log_file, cfg.resume)
+            progress.log, progress.log_new, progress.log_backup = _open_log(log_file, cfg.resume)
             _log(progress.log, _start_record(ctx, len(train_idx), progress.start_epoch, fit.loss_weights))
             for note in notes if on_note is not None else ():
                 on_note(note)
@@ -468,12 +497,12 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
             _log(progress.log, {"event": "end", "best_epoch": progress.best_epoch, "best_rmse_m": progress.best_metric,
                                 "output": str(output), "resume": str(resume_file)})
     except KeyboardInterrupt:
-        _drop_temporary_log(progress)
+        _undo_new_log(progress)
         saved = progress.saved_epoch if progress is not None else (int(state["epoch"]) if state else 0)
         raise _interrupted(cfg, resume_file, saved) from None
     except BaseException:
         # A new run that fails before its first checkpoint leaves nothing behind, not even a log.
-        _drop_temporary_log(progress)
+        _undo_new_log(progress)
         raise
     finally:
         if progress is not None and progress.log is not None:
@@ -484,16 +513,19 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
                        len(progress.history), progress.history, card, procs.rank, notes)
 
 
-def _drop_temporary_log(progress: Optional[_Progress]) -> None:
-    """Close and delete a new run's log that has not reached its first checkpoint."""
-    if progress is None or progress.log_tmp is None:
+def _undo_new_log(progress: Optional[_Progress]) -> None:
+    """Close and delete a new run's log that has not reached its first checkpoint, and put back
+    the earlier run's log it replaced (--overwrite)."""
+    if progress is None or progress.log_new is None:
         return
     if progress.log is not None:
         progress.log.close()
         progress.log = None
-    if progress.log_tmp.is_file():
-        progress.log_tmp.unlink()
-    progress.log_tmp = None
+    if progress.log_backup is not None:
+        os.replace(str(progress.log_backup), str(progress.log_new))
+    elif progress.log_new.is_file():
+        progress.log_new.unlink()
+    progress.log_new = progress.log_backup = None
 
 
 def _interrupted(cfg: TrainConfig, resume_file: Path, saved_epoch: int) -> TrainingInterrupted:
@@ -501,22 +533,42 @@ def _interrupted(cfg: TrainConfig, resume_file: Path, saved_epoch: int) -> Train
     if saved_epoch <= 0:
         return TrainingInterrupted("interrupted before the first epoch was saved: nothing of this run was kept; "
                                    "run the command again")
-    return TrainingInterrupted("interrupted after epoch %d of %d (saved in %s): continue with the same command and "
-                               "--resume, from epoch %d" % (saved_epoch, cfg.epochs, resume_file, saved_epoch + 1))
+    # --resume refuses --weights and --overwrite: the advice names what to drop.
+    if cfg.weights or cfg.overwrite:
+        how = "with --resume%s%s" % (" instead of --weights %s" % cfg.weights if cfg.weights else "",
+                                     ", without --overwrite" if cfg.overwrite else "")
+    else:
+        how = "and --resume"
+    return TrainingInterrupted("interrupted after epoch %d of %d (saved in %s): continue with the same command %s, "
+                               "from epoch %d" % (saved_epoch, cfg.epochs, resume_file, how, saved_epoch + 1))
 
 
 @contextlib.contextmanager
 def _collective(procs: _Procs) -> Iterator[None]:
     """Around the collective ops (DDP's parameter broadcast and gradient all-reduce, all_reduce,
-    barrier): on a rank > 0 their error once rank 0 has stopped (gloo's "connection closed by
-    peer") becomes one line, RankStoppedError; rank 0 reports the cause. Rank 0, a single process
-    and out-of-memory errors raise as they are."""
+    barrier): on a rank > 0 their error once rank 0 has stopped (:func:`_lost_peer`: gloo's
+    "connection closed by peer") becomes one line, RankStoppedError; rank 0 reports the cause.
+    Rank 0, a single process and any other error (out of memory, a bug in the forward) raise as
+    they are."""
     try:
         yield
-    except RuntimeError as exc:  # torch.distributed.DistBackendError is one
-        if procs.is_main or not procs.distributed or isinstance(exc, torch.cuda.OutOfMemoryError):
+    except RuntimeError as exc:
+        if procs.is_main or not procs.distributed or not _lost_peer(exc):
             raise
         raise RankStoppedError("rank %d stopped: rank 0 failed (see its error)" % procs.rank) from None
+
+
+LOST_PEER = ("connection closed", "connection reset", "broken pipe")  # gloo's and NCCL's words for it
+
+
+def _lost_peer(exc: RuntimeError) -> bool:
+    """Whether ``exc`` says another process of the run is gone: torch.distributed's
+    DistBackendError, or a RuntimeError whose message shows a closed or reset connection."""
+    backend_error = getattr(dist, "DistBackendError", None)
+    if backend_error is not None and isinstance(exc, backend_error):
+        return True
+    text = str(exc).lower()
+    return any(words in text for words in LOST_PEER)
 
 
 def _resolve_resume(cfg: TrainConfig, variant: str, resume_file: Path
@@ -531,16 +583,24 @@ def _resolve_resume(cfg: TrainConfig, variant: str, resume_file: Path
     return cfg, state, run
 
 
-def _card_for(cfg: TrainConfig, variant: str, data: DepthDataset, state: Optional[Dict[str, Any]],
+def _card_for(cfg: TrainConfig, variant: str, data_dataset: str, state: Optional[Dict[str, Any]],
               run: Optional[Dict[str, Any]]) -> Tuple[ModelCard, List[str]]:
     """The card the run trains for, checked against the run being resumed, and its notes.
 
-    The dataset (card) is --dataset, else the --weights' own card's (:func:`weights_card`), else
-    the data format's; the input size --input-size, else the weights' card's when the run keeps
-    their dataset, else the dataset's. A --dataset other than the weights' card is transfer
-    learning: allowed, with a note saying what changes (normalization, output unit, size)."""
+    ``data_dataset`` is the data format's dataset (its reader's ``dataset``). The dataset (card)
+    is --dataset, else the one the --weights' own card (:func:`weights_card`) and the data format
+    agree on, else the data format's: weights with a card of another dataset than the format's,
+    without --dataset, are refused (UsageError), never a silent switch of card. The input size is
+    --input-size, else the weights' card's when the run keeps their dataset, else the dataset's.
+    A --dataset other than the weights' card is transfer learning: allowed, with a note saying
+    what changes (normalization, output unit, size)."""
     own = weights_card(cfg.weights, variant)
-    dataset_name = get_dataset(cfg.dataset or (own.dataset if own is not None else data.dataset)).name
+    data_dataset = get_dataset(data_dataset).name
+    if cfg.dataset is None and own is not None and own.dataset != data_dataset:
+        raise UsageError("--weights %s are for the %s card, and --format %s data is %s's: pass --dataset %s or "
+                         "--dataset %s (the card the run trains for)"
+                         % (cfg.weights, own.dataset, cfg.format, data_dataset, own.dataset, data_dataset))
+    dataset_name = get_dataset(cfg.dataset or data_dataset).name
     card = official_card(variant, dataset_name) if variant != "test" else _test_card(dataset_name)
     keeps_own = own is not None and own.dataset == dataset_name
     size = cfg.input_size if cfg.input_size is not None else (own.input_size if keeps_own else None)
@@ -679,16 +739,25 @@ def _validation_crop(cfg: TrainConfig, val_data: DepthDataset) -> str:
     return cfg.val_crop if cfg.val_crop is not None else (val_data.default_crop or "none")
 
 
-def _open_log(log_file: Path, resume: bool) -> Tuple[IO[str], Optional[Path]]:
-    """(the log open for writing, its temporary name or None). On resume the log is appended to;
-    a new run writes a temporary file beside it (:func:`atomic.temp_path_for`), renamed onto it at
-    the first checkpoint (:func:`_finish_epoch`), so that until then an earlier run's log stays."""
+def _open_log(log_file: Path, resume: bool) -> Tuple[IO[str], Optional[Path], Optional[Path]]:
+    """(the log open for writing; ``log_file`` in a new run, else None; the backup of the earlier
+    run's log it replaces, else None). On resume the log is appended to. A new run writes
+    ``log_file`` from the start; an earlier log there (--overwrite) is first renamed to a hidden
+    name beside it (:func:`atomic.temp_path_for`), deleted at the first checkpoint
+    (:func:`_finish_epoch`) or put back if the run fails before it (:func:`_undo_new_log`)."""
+    backup = None  # type: Optional[Path]
     try:
         if resume:
-            return open(str(log_file), "a"), None
-        tmp = temp_path_for(log_file)
-        return open(str(tmp), "w"), tmp
+            return open(str(log_file), "a"), None, None
+        if log_file.is_file():
+            backup = temp_path_for(log_file)
+            os.replace(str(log_file), str(backup))
+        return open(str(log_file), "w"), log_file, backup
     except OSError as exc:
+        if backup is not None and backup.is_file() and not log_file.exists():
+            os.replace(str(backup), str(log_file))
+        elif backup is not None and backup.is_file():
+            backup.unlink()  # (temp_path_for made it; the rename failed)
         raise OutputError("cannot write the log %s (%s): choose another --log"
                           % (log_file, exc.strerror or exc)) from None
 
@@ -756,9 +825,10 @@ def _finish_epoch(ctx: _RunContext, fit: _Fit, progress: _Progress, epoch: int, 
         _save_best(fit.model, card, ctx.output)
     _save_resume(ctx, fit, progress, epoch)
     progress.saved_epoch = epoch
-    if progress.log_tmp is not None:  # the first checkpoint of a new run: its log takes the log's name
-        os.replace(str(progress.log_tmp), str(ctx.log_file))
-        progress.log_tmp = None
+    if progress.log_new is not None:  # the first checkpoint of a new run: the earlier run's log goes
+        if progress.log_backup is not None and progress.log_backup.is_file():
+            progress.log_backup.unlink()
+        progress.log_new = progress.log_backup = None
     record = {"event": "epoch", "epoch": epoch, **trained,
               "val": {k: report.mean[k] for k in ("rmse_m", "rel", "delta1", "delta2", "delta3",
                                                    "rmse_log", "log10")},

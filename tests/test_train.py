@@ -347,6 +347,31 @@ def test_resume_errors_and_existing_output(xxs_checkpoint, tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_resume_without_output_finds_the_run_by_its_default_name(tmp_path, monkeypatch):
+    # A run started with --weights kitti-xxs --dataset kitti on redwood data is saved under
+    # meter_xxs_kitti.pt; --resume (no --weights, no --output) finds it there, not under nyu's name.
+    monkeypatch.chdir(tmp_path)
+    resume = ["train", "--data", str(REDWOOD), "--format", "redwood", "--variant", "xxs", "--epochs", "2",
+              "--resume", "--quiet"]
+    r = runner.invoke(app, resume)
+    assert r.exit_code == 2 and r.stderr == ("error: no resume file (looked for meter_xxs_nyu.pt.resume, "
+                                             "meter_xxs_kitti.pt.resume): pass --output of the run to continue\n")
+    r = runner.invoke(app, ["train", "--data", str(REDWOOD), "--format", "redwood", "--variant", "xxs", "--weights",
+                            str(KITTI_XXS), "--dataset", "kitti", "--input-size", "64x64", "--epochs", "1", "-b", "5",
+                            "--val-fraction", "0", "--lr", "1e-4", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["meter_xxs_kitti.pt", "meter_xxs_kitti.pt.card.json",
+                                                          "meter_xxs_kitti.pt.log.jsonl", "meter_xxs_kitti.pt.resume"]
+    r = runner.invoke(app, resume + ["--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["output"] == "meter_xxs_kitti.pt" and json.loads(r.stdout)["epochs_run"] == 1
+    assert _start("meter_xxs_kitti.pt.log.jsonl")["start_epoch"] == 2
+    (tmp_path / "meter_xxs_nyu.pt.resume").write_bytes(b"")         # two runs: which one is not guessed
+    r = runner.invoke(app, resume)
+    assert r.exit_code == 2 and r.stderr == ("error: several resume files (meter_xxs_nyu.pt.resume, "
+                                             "meter_xxs_kitti.pt.resume): pass --output of the run to continue\n")
+
+
 def test_resume_refuses_options_that_differ_from_the_run(tmp_path, monkeypatch):
     # The run: a card (nyu, 64x64), lr 5e-3 x0.1 every epoch, batch 2, a 0.2 hold-out, no augmentation.
     out = tmp_path / "run.pt"
@@ -497,6 +522,30 @@ def test_the_same_weights_save_to_the_same_bytes(tmp_path):
     assert all(torch.equal(back[k], v) for k, v in sd.items())
 
 
+def test_a_full_disk_is_one_line_naming_the_file(tmp_path, monkeypatch):
+    # torch.save on a full disk: a RuntimeError from its zip writer, after a whole epoch.
+    import meter_edge.train as train_mod
+    from meter_edge.errors import OutputError
+
+    def full(obj, f, *a, **k):
+        f.write(b"PK")
+        raise RuntimeError("[enforce fail at inline_container.cc:595] . unexpected pos 64 vs 2")
+
+    monkeypatch.setattr(train_mod.torch, "save", full)
+    with pytest.raises(OutputError) as exc:
+        train_mod.save_atomic({"w": torch.zeros(1)}, tmp_path / "a.pt")
+    assert str(exc.value) == ("cannot write %s ([enforce fail at inline_container.cc:595] . unexpected pos 64 vs 2): "
+                              "is the disk full? free space or choose another output folder" % (tmp_path / "a.pt"))
+    assert list(tmp_path.iterdir()) == []                                     # no temporary left
+    out = tmp_path / "run" / "o.pt"
+    out.parent.mkdir()
+    r = _train_cli(REDWOOD, out, "--val-fraction", "0", fmt="redwood")
+    assert r.exit_code == 2 and r.stderr == ("error: cannot write %s ([enforce fail at inline_container.cc:595] . "
+                                             "unexpected pos 64 vs 2): is the disk full? free space or choose another "
+                                             "output folder\n" % out), r.output
+    assert list(out.parent.iterdir()) == []                                   # nor a log of a run that saved nothing
+
+
 # --- the card from the weights; notes --------------------------------------------------------------
 
 KITTI_XXS = SHARED / "weights" / "build_model_best_kitti_xxs"       # the official kitti-xxs, by checksum
@@ -506,11 +555,30 @@ def _start(log_path):
     return [json.loads(l) for l in Path(log_path).read_text().splitlines() if '"event": "start"' in l][-1]
 
 
-def test_official_kitti_weights_train_for_the_kitti_card_without_dataset(tmp_path):
-    # redwood data (an NYU-card format): the KITTI weights keep their card, x/255 input and dm output.
+def test_weights_of_another_card_than_the_data_format_need_dataset(tmp_path, monkeypatch):
+    # redwood data (an NYU-card format) and the KITTI weights: which card is meant is not guessed.
+    import meter_edge.train as train_mod
+
+    with monkeypatch.context() as m:                  # refused before the data is opened
+        m.setattr(train_mod, "open_dataset", lambda *a, **k: pytest.fail("opened the data before refusing"))
+        with pytest.raises(UsageError) as exc:
+            train(_cfg(tmp_path / "k.pt", variant="xxs", weights=str(KITTI_XXS), epochs=1, input_size=None))
+    assert str(exc.value) == ("--weights %s are for the kitti card, and --format redwood data is nyu's: pass "
+                              "--dataset kitti or --dataset nyu (the card the run trains for)" % KITTI_XXS)
+    assert list(tmp_path.iterdir()) == []
+    r = _train_cli(REDWOOD, tmp_path / "k.pt", "--weights", "kitti-xxs", fmt="redwood")
+    assert r.exit_code == 2 and r.stderr == (
+        "error: --weights kitti-xxs are for the kitti card, and --format redwood data is nyu's: pass --dataset kitti "
+        "or --dataset nyu (the card the run trains for)\n"), r.output
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_official_kitti_weights_train_for_the_kitti_card_with_dataset_kitti(tmp_path):
+    # redwood data (an NYU-card format), --dataset kitti: the KITTI weights keep their card, x/255
+    # input and dm output, without a note.
     from meter_edge.train import default_output
 
-    r = train(_cfg(tmp_path / "k.pt", variant="xxs", weights=str(KITTI_XXS), epochs=1, lr=1e-4))
+    r = train(_cfg(tmp_path / "k.pt", variant="xxs", weights=str(KITTI_XXS), dataset="kitti", epochs=1, lr=1e-4))
     assert (r.card.dataset, r.card.normalization, r.card.output_unit, r.card.depth_cap_m) == ("kitti", "unit", "dm", 80)
     assert r.card.input_size == (64, 64) and r.notes == []
     start = _start(r.log_path)
@@ -523,9 +591,14 @@ def test_official_kitti_weights_train_for_the_kitti_card_without_dataset(tmp_pat
 
 def test_a_carded_checkpoint_fine_tunes_at_its_card_and_size(tmp_path):
     first = train(_cfg(tmp_path / "a.pt", dataset="kitti", input_size=(64, 128), epochs=1))
-    tuned = train(_cfg(tmp_path / "b.pt", weights=str(first.output), input_size=None, epochs=1))
+    tuned = train(_cfg(tmp_path / "b.pt", weights=str(first.output), dataset="kitti", input_size=None, epochs=1))
     assert (tuned.card.dataset, tuned.card.input_size, tuned.card.output_unit) == ("kitti", (64, 128), "dm")
     assert tuned.history[0]["samples"] == 5 and tuned.notes == []
+    # A card of the data format's dataset (redwood: nyu) needs no --dataset: its card and size are kept.
+    nyu = train(_cfg(tmp_path / "c.pt", input_size=(64, 128), epochs=1))
+    tuned = train(_cfg(tmp_path / "d.pt", weights=str(nyu.output), input_size=None, epochs=1))
+    assert (tuned.card.dataset, tuned.card.input_size, tuned.card.output_unit) == ("nyu", (64, 128), "cm")
+    assert tuned.notes == []
 
 
 def test_a_dataset_other_than_the_weights_card_is_noted(tmp_path):
@@ -544,7 +617,7 @@ def test_a_dataset_other_than_the_weights_card_is_noted(tmp_path):
     from meter_edge.train import _card_for
 
     card, notes = _card_for(TrainConfig(str(REDWOOD), "redwood", "xxs", str(out), dataset="nyu",
-                                        weights=str(KITTI_XXS)), "xxs", _open(REDWOOD, "redwood"), None, None)
+                                        weights=str(KITTI_XXS)), "xxs", _open(REDWOOD, "redwood").dataset, None, None)
     assert card.input_size == (192, 256) and card.dataset == "nyu"
     assert notes == [note % "192x256"]
 
@@ -622,19 +695,36 @@ def test_a_failed_overwrite_run_leaves_the_previous_run_intact(tmp_path):
     with pytest.raises(UsageError, match="training diverged"):
         train(_cfg(out, epochs=1, lr=1e6, overwrite=True))
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before      # the old log too, no temporary
-    # A new run writes its log beside the old one until its first checkpoint, then replaces it.
-    seen = []
+    # A new run writes its log at its name from the start (tail -f follows it), the old one kept
+    # under a hidden name beside it until the first checkpoint, then deleted.
+    seen = {}
 
     def on_step(s):
         if s["epoch"] == 1 and s["step"] == 1:
-            seen.extend(sorted(p.name for p in tmp_path.iterdir()))
+            seen["names"] = sorted(p.name for p in tmp_path.iterdir())
+            seen["log"] = (tmp_path / "o.pt.log.jsonl").read_text()
 
     r = train(_cfg(out, epochs=1, overwrite=True, seed=1), on_step=on_step)
-    temps = [n for n in seen if n not in before]
-    assert len(temps) == 1 and re.fullmatch(r"\.o\.pt\.log\.\w+\.part\.jsonl", temps[0]), seen
+    backups = [n for n in seen["names"] if n not in before]
+    assert len(backups) == 1 and re.fullmatch(r"\.o\.pt\.log\.\w+\.part\.jsonl", backups[0]), seen
+    assert [json.loads(l)["event"] for l in seen["log"].splitlines()] == ["start"]       # the new run's, in epoch 1
     assert (tmp_path / "o.pt.log.jsonl").read_bytes() != before["o.pt.log.jsonl"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before)                  # no backup left
     assert [json.loads(l)["event"] for l in r.log_path.read_text().splitlines()] == ["start", "epoch", "end"]
+
+
+def test_a_new_run_logs_at_the_final_name_from_its_first_epoch(tmp_path):
+    out = tmp_path / "n.pt"
+    seen = []
+
+    def on_step(s):
+        if s["step"] == 1:
+            seen.append((s["epoch"], sorted(p.name for p in tmp_path.iterdir()),
+                         [json.loads(l)["event"] for l in (tmp_path / "n.pt.log.jsonl").read_text().splitlines()]))
+
+    train(_cfg(out, epochs=2), on_step=on_step)
+    assert seen == [(1, ["n.pt.log.jsonl"], ["start"]),
+                    (2, ["n.pt", "n.pt.card.json", "n.pt.log.jsonl", "n.pt.resume"], ["start", "epoch"])]
 
 
 def test_divergence_names_the_stepped_lr(tmp_path, monkeypatch):
@@ -677,6 +767,15 @@ def test_an_interrupted_run_says_how_to_continue(tmp_path):
                               "--resume, from epoch 2" % (tmp_path / "i.pt.resume"))
     r = train(_cfg(tmp_path / "i.pt", epochs=3, resume=True))
     assert [h["epoch"] for h in r.history] == [2, 3]
+    # --resume refuses --weights and --overwrite: the advice says to drop them.
+    with pytest.raises(TrainingInterrupted) as exc:
+        train(_cfg(tmp_path / "i.pt", epochs=3, overwrite=True, weights=str(r.output)), on_step=stop_at(2))
+    assert str(exc.value) == ("interrupted after epoch 1 of 3 (saved in %s): continue with the same command with "
+                              "--resume instead of --weights %s, without --overwrite, from epoch 2"
+                              % (tmp_path / "i.pt.resume", r.output))
+    with pytest.raises(TrainingInterrupted) as exc:
+        train(_cfg(tmp_path / "i.pt", epochs=3, overwrite=True), on_step=stop_at(2))
+    assert str(exc.value).endswith("continue with the same command with --resume, without --overwrite, from epoch 2")
 
 
 def test_the_cli_prints_the_interruption_line(tmp_path, monkeypatch):
@@ -715,6 +814,29 @@ def test_a_rank_after_rank_0_failed_stops_with_one_line(tmp_path, monkeypatch):
         assert not out.exists()
 
 
+def test_a_rank_after_rank_0_failed_knows_a_lost_peer_from_other_errors(tmp_path, monkeypatch):
+    # On rank 1: a RuntimeError that shows a lost connection is rank 0 gone (one line); any other
+    # RuntimeError in forward/backward is this rank's own and propagates as it is.
+    import meter_edge.train as train_mod
+
+    monkeypatch.setattr(train_mod, "_distribute", lambda model, procs: model)
+    monkeypatch.setattr(train_mod, "_start_processes", lambda cfg: train_mod._Procs(2, 1, 1, torch.device("cpu")))
+    for message, lost in (("[../third_party/gloo/gloo/transport/tcp/pair.cc:598] Connection reset by peer", True),
+                          ("NCCL error: unhandled system error, Broken pipe", True),
+                          ("mat1 and mat2 shapes cannot be multiplied (2x3 and 4x5)", False)):
+        def fails(self, *a, message=message, **k):
+            raise RuntimeError(message)
+
+        monkeypatch.setattr(train_mod.BalancedLoss, "forward", fails)
+        out = tmp_path / "r.pt"
+        r = _train_cli(REDWOOD, out, "--batch-size", "2", fmt="redwood")
+        if lost:
+            assert r.exit_code == 1 and r.stderr == "error: rank 1 stopped: rank 0 failed (see its error)\n", r.output
+        else:
+            assert type(r.exception) is RuntimeError and str(r.exception) == message
+        assert not out.exists()
+
+
 def test_train_help_names_the_loss_weights_and_validation_crops():
     r = runner.invoke(app, ["train", "--help"], terminal_width=200)
     text = " ".join(r.output.split())
@@ -722,6 +844,8 @@ def test_train_help_names_the_loss_weights_and_validation_crops():
     assert "the balanced loss (lambda1 0.5, lambda2 = lambda3 = 100 for cm (nyu), 10 for dm (kitti))" in text
     assert "(crop, as eval: nyu for nyu-mat, nyu-csv; garg for kitti; none for folder, icl, redwood, tum, sun, " \
            "nyu-raw)" in text
+    assert "After Ctrl-C, the same command with --resume (instead of --weights, and without --overwrite) " \
+           "continues from the next epoch." in text
 
 
 def test_training_counts_the_depth_evaluation_counts(tmp_path):

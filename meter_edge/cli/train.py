@@ -35,9 +35,10 @@ HELP = (
     "Train or fine-tune METER with the paper's recipe: AdamW (0.9/0.999, wd 0.01), lr x0.1 every 20 "
     "epochs, the balanced loss (" + _loss_weights_help() + "), the default + shifting-strategy "
     "augmentation, validation with the paper's metrics every epoch (crop, as eval: " + _crops_help() + ").\n\n"
-    "The card (input normalization, output unit, input size) is --dataset's, else the --weights' own (an "
-    "official checkpoint, or one train wrote a card for), else the data format's; a --dataset other than the "
-    "weights' fine-tunes them for another card (noted).\n\n"
+    "The card (input normalization, output unit, input size) is --dataset's, else the data format's; --weights "
+    "with a card of their own (an official checkpoint, or one train wrote a card for) of another dataset than "
+    "the format's need --dataset; a --dataset other than the weights' fine-tunes them for another card "
+    "(noted).\n\n"
     "The best epoch (lowest validation RMSE) is kept at --output as a plain state dict in the "
     "official layout (loads in every meter-edge command and the authors' code), with its model card "
     "in OUTPUT.card.json (the dataset, input size and units it was trained for: export, check and eval "
@@ -46,7 +47,8 @@ HELP = (
     "--batch-size is the global batch; several GPUs or CPU processes: run under torchrun.\n\n"
     "--resume continues the run with its own card, batch, lr schedule, seed, validation split or set, "
     "augmentation and log: leave those options out (or repeat them unchanged); a different value is refused "
-    "(the log may move). After Ctrl-C, the same command with --resume continues from the next epoch.\n\n"
+    "(the log may move). After Ctrl-C, the same command with --resume (instead of --weights, and without --overwrite) "
+    "continues from the next epoch.\n\n"
     "Examples:\n\n"
     "  meter-edge train --data nyu_data/data/nyu2_train.csv --format nyu-csv --variant xxs --output xxs.pt\n\n"
     "  meter-edge train --data my_robot --format folder --variant xxs --weights nyu-xxs --epochs 10 "
@@ -63,8 +65,9 @@ def register(app: typer.Typer) -> None:
         format: Format = typer.Option(..., "--format", "-f", help="Dataset format."),
         variant: c.Variant = typer.Option(..., "--variant", "-v", help="Model size."),
         dataset: Optional[c.Dataset] = typer.Option(None, "--dataset", "-d", help="Card: nyu (cm, standardized "
-                                                    "input) or kitti (dm, x/255); default the --weights' card, "
-                                                    "else from --format (on --resume the run's)."),
+                                                    "input) or kitti (dm, x/255); default from --format (needed "
+                                                    "when the --weights' card is another; on --resume the "
+                                                    "run's)."),
         epochs: int = typer.Option(60, "--epochs", help="Epochs in all, resumed ones included (the paper: 60)."),
         batch_size: Optional[int] = typer.Option(None, "--batch-size", "-b", help="Global batch size (default "
                                                  "128, the paper's; on --resume the run's)."),
@@ -74,7 +77,8 @@ def register(app: typer.Typer) -> None:
                                               "(default 20; on --resume the run's)."),
         weights: Optional[str] = typer.Option(None, "--weights", "-w", help="Initial weights: path or official name."),
         output: Optional[Path] = typer.Option(None, "--output", "-o",
-                                              help="Best checkpoint (default meter_VARIANT_DATASET.pt)."),
+                                              help="Best checkpoint (default meter_VARIANT_DATASET.pt; on "
+                                                   "--resume the one such name with a resume file)."),
         resume: bool = typer.Option(False, "--resume", help="Continue from OUTPUT.resume (appends to the log)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Start over even if OUTPUT, OUTPUT.resume or "
                                        "the log exist (not with --resume); they are replaced at the new run's "
@@ -107,10 +111,15 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress output."),
     ) -> None:
         from ..sizes import parse_input_size
-        from ..train import TrainConfig, TrainingInterrupted, default_output, train
+        from ..train import TrainConfig, TrainingInterrupted, default_output, resume_output, train
 
         fmt = c.enum_value(format)
-        out = output or default_output(c.enum_value(variant), c.enum_value(dataset), fmt, weights)
+        if output is not None:
+            out = output
+        elif resume and not overwrite and not weights:  # (with them, train refuses the contradiction)
+            out = resume_output(c.enum_value(variant), fmt)
+        else:
+            out = default_output(c.enum_value(variant), c.enum_value(dataset), fmt, weights)
         cfg = TrainConfig(
             data=str(data), format=fmt, variant=c.enum_value(variant), output=str(out),
             dataset=c.enum_value(dataset), epochs=epochs, batch_size=batch_size, lr=lr, lr_step_epochs=lr_step,
