@@ -77,7 +77,7 @@ def register(app: typer.Typer) -> None:
                                               "(default 20; on --resume the run's)."),
         weights: Optional[str] = typer.Option(None, "--weights", "-w", help="Initial weights: path or official name."),
         output: Optional[Path] = typer.Option(None, "--output", "-o",
-                                              help="Best checkpoint (default meter_VARIANT_DATASET.pt; on "
+                                              help="Best checkpoint (default meter_xxs_nyu.pt for xxs and nyu; on "
                                                    "--resume the one such name with a resume file)."),
         resume: bool = typer.Option(False, "--resume", help="Continue from OUTPUT.resume (appends to the log)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Start over even if OUTPUT, OUTPUT.resume or "
@@ -103,7 +103,7 @@ def register(app: typer.Typer) -> None:
         log: Optional[Path] = typer.Option(None, "--log", help="JSON-lines log (default OUTPUT.log.jsonl; on "
                                            "--resume the run's)."),
         depth_scale: Optional[float] = typer.Option(None, "--depth-scale",
-                                                    help="Stored depth value per metre (folder/icl/redwood/tum)."),
+                                                    help="Stored depth value per metre (formats folder, icl, redwood, tum)."),
         list_file: Optional[Path] = typer.Option(None, "--list", help="kitti: the Eigen split file list."),
         depth_root: Optional[Path] = typer.Option(None, "--depth-root",
                                                   help="kitti: ground-truth root folder (default: --data)."),
