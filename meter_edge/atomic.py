@@ -95,11 +95,17 @@ def temp_path_for(path: PathLike) -> Path:
     return Path(tmp)
 
 
+# A full disk, a quota, a file-size limit: all "is the disk full?".
+DISK_FULL_ERRNOS = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC), errno.EFBIG)
+
+
 def output_error(path: PathLike, exc: OSError) -> OutputError:
-    """The one line for an OSError while writing ``path``: the file, the OS's reason, what to do."""
+    """The one line for an OSError while writing ``path``: the file, the OS's reason, what to do.
+    An OSError without errno is a short write (numpy's tofile says "N requested and M written"
+    and sets none): a full disk, as ENOSPC."""
     code = exc.errno
-    if code in (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)):
-        advice = "free space or choose another output folder"
+    if code is None or code in DISK_FULL_ERRNOS:  # no errno: a short write (numpy's "N requested and M written")
+        advice = "is the disk full? free space or choose another output folder"
     elif code in (errno.EISDIR, errno.ENOTEMPTY):
         advice = "a folder has that name: move it away or choose another output folder"
     elif code == errno.ENAMETOOLONG:

@@ -373,3 +373,39 @@ def test_a_truncated_video_is_run_and_noted(nyu_xxs_onnx, tmp_path):
     assert "note: %s: %s" % (cut, note) in r.stderr
     r = infer(video, "--model", nyu_xxs_onnx, "-o", tmp_path / "o4", "--max-frames", "4", "--json")
     assert "notes" not in json.loads(r.stdout)["items"][0]                             # shortened on purpose
+
+
+# A real full disk without root: a file-size limit (RLIMIT_FSIZE, SIGXFSZ ignored) makes writes past it fail,
+# numpy's as a short write with no errno ("1228800 requested and 199872 written"), the others with EFBIG.
+FSIZE_CLI = ("import resource, runpy, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+             "resource.setrlimit(resource.RLIMIT_FSIZE, (200000, resource.RLIM_INFINITY)); "
+             "sys.argv = ['meter-edge'] + sys.argv[1:]; runpy.run_module('meter_edge', run_name='__main__')")
+
+
+def test_a_full_disk_fails_the_item_being_written_and_the_run_goes_on(nyu_xxs_onnx, tmp_path):
+    import re
+
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), cv2.resize(cv2.imread(str(IMG1)), (64, 48), interpolation=cv2.INTER_AREA))
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-c", FSIZE_CLI, "infer", *[str(a) for a in args]],
+                              capture_output=True, text=True, cwd=str(tmp_path), timeout=120)
+
+    out = tmp_path / "out"
+    r = run(small, IMG1, "--model", nyu_xxs_onnx, "-o", out, "--json")
+    assert r.returncode == 1, r.stderr
+    assert "Traceback" not in r.stderr
+    report = json.loads(r.stdout)
+    assert [it["ok"] for it in report["items"]] == [True, False] and report["exit_code"] == 1
+    why = report["items"][1]["error"]
+    assert re.fullmatch(r"cannot write %s \(307200 requested and \d+ written\): is the disk full\? free space or "
+                        r"choose another output folder" % re.escape(str(out / "1_image.npy")), why), why
+    assert report["items"][1]["files"] == 0 and report["items"][1]["outputs"] == {}
+    assert sorted(p.name for p in out.iterdir()) == ["small.npy", "small_color.png", "small_depth.png"]  # no temp
+    r = run(IMG1, IMG2, "--model", nyu_xxs_onnx, "-o", tmp_path / "o2")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    lines = r.stderr.splitlines()
+    assert lines[-1].startswith("error: none of the 2 inputs ")
+    assert sum(line.startswith("skipped: cannot write ") for line in lines) == 2
+    assert not (tmp_path / "o2").exists()      # a new folder that received nothing is removed

@@ -236,8 +236,8 @@ def test_os_errors_while_writing_are_one_line_naming_the_file(tmp_path, monkeypa
     cam = Intrinsics(5.0, 5.0, 2.0, 2.0, (4, 4))
     for path, write in ((tmp_path / "a_depth.png", lambda p: io.write_depth_png(p, depth)),
                         (tmp_path / "a.ply", lambda p: write_pointcloud(p, depth, cam))):
-        with pytest.raises(OutputError, match=r"^cannot write %s \(No space left on device\): free space or choose "
-                           r"another output folder$" % re.escape(str(path))):
+        with pytest.raises(OutputError, match=r"^cannot write %s \(No space left on device\): is the disk full\? free "
+                           r"space or choose another output folder$" % re.escape(str(path))):
             write(path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npy"]   # no temporary file left
 

@@ -185,3 +185,34 @@ def test_the_runs_write_time_is_the_items_write_time(nyu_xxs_onnx, tmp_path):
     d = job.run_infer(req, notify=lines.append).to_dict()   # the progress display is not in either
     assert d["mean_ms"]["write"] == d["items"][0]["timings_ms"]["write"] > 0
     assert d["mean_ms"] == {k: d["items"][0]["timings_ms"][k] for k in d["mean_ms"]}
+
+
+def test_a_frame_file_that_cannot_be_written_fails_its_video_and_the_run_goes_on(nyu_xxs_onnx, tmp_path,
+                                                                                  monkeypatch):
+    from meter_edge.runtime import io
+
+    video = _small_video(tmp_path / "clip.avi")
+    real, calls = io.write_bytes_atomic, [0]
+
+    def short(path, data):  # the 3rd depth PNG meets a full disk: a short write (no errno), in the real atomic path
+        calls[0] += 1
+        if calls[0] < 3:
+            return real(path, data)
+        with io.atomic_path(path) as tmp, io.os_errors_named(path):
+            tmp.write_bytes(data[:10])
+            raise OSError("%d requested and 10 written" % len(data))
+
+    monkeypatch.setattr(batch, "write_depth_png", lambda p, d: short(p, io.encode_image(io.depth_to_mm16(d))))
+    req = job.InferRequest(inputs=[str(video)], model=nyu_xxs_onnx, output_dir=tmp_path / "out", threads=1,
+                           options=batch.OutputOptions(frames=True))
+    out = job.run_infer(req)
+    frames = tmp_path / "out" / "clip_frames"
+    item = out.report.items[0]
+    assert out.exit_code == 2 and not item.ok and item.files == 7          # frames 0 and 1, and frame 2's .npy
+    assert item.outputs == {"frames_dir": str(frames)}
+    assert item.error.startswith("cannot write %s (" % (frames / "000002_depth.png"))
+    assert item.error.endswith(" written): is the disk full? free space or choose another output folder")
+    assert out.failure() == item.error
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["clip_frames"]    # no video, no temporary file
+    assert sorted(p.name for p in frames.iterdir()) == ["%06d%s" % (k, end) for k in range(3) for end in (
+        ".npy", "_color.png", "_depth.png")][:-2]

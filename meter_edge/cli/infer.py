@@ -27,8 +27,9 @@ $METER_EDGE_HOME/models/ (the one `bench --variant` uses; or what `meter-edge ex
 needs --input-size, --normalize and --unit; a file with a card refuses them (and --dataset)
 unless they say what its card says. --depth-cap overrides either.
 
-Exit codes: 0 all written; 1 some inputs failed (reported, skipped; the others written);
-2 nothing written (bad arguments, model or output folder).
+Exit codes: 0 all written; 1 some inputs failed (unreadable, or their outputs could not be
+written, e.g. a full disk: reported, skipped; the others written); 2 nothing written (bad
+arguments, model or output folder, or every input failed).
 
 Examples:
 

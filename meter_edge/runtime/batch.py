@@ -408,10 +408,12 @@ def _image_notes(image: np.ndarray, read_notes: Sequence[str] = (), input_size: 
 
 
 def write_depth_outputs(paths: Dict[str, Path], image: np.ndarray, depth: np.ndarray, card: Any,
-                        opts: OutputOptions, cam: Optional[Intrinsics] = None) -> Dict[str, str]:
+                        opts: OutputOptions, cam: Optional[Intrinsics] = None,
+                        written: Optional[Dict[str, str]] = None) -> Dict[str, str]:
     """Write the outputs ``paths`` names for one image and its depth (each atomically); the
-    point cloud's camera is ``cam``, or resolved from ``opts`` and the card."""
-    written = {}
+    point cloud's camera is ``cam``, or resolved from ``opts`` and the card. Each file written
+    goes into ``written`` (returned) as it is done: after an OutputError it holds those before."""
+    written = {} if written is None else written
     if "npy" in paths:
         written["npy"] = str(write_npy(paths["npy"], depth.astype(np.float32, copy=False)))
     if "depth_png" in paths:
@@ -486,8 +488,9 @@ def run_images(estimator: Any, images: Sequence[Path], out_dir: Path, opts: Outp
     """Depth for every image, outputs written to ``out_dir`` (decode, inference and writing
     overlapped). Unreadable images are reported in their ItemResult and skipped.
 
-    Raises OutputError before any work when an output exists (without ``opts.overwrite``), and
-    OutputError if writing fails midway (the file being written is never left half-written).
+    Raises OutputError before any work when an output exists (without ``opts.overwrite``). A
+    write that fails midway (a full disk) fails that image's item, with the files it wrote before
+    (the file being written is never left half-written), and the run goes on.
     """
     if opts.pointcloud:
         check_camera_for(estimator.card, opts.fx)
@@ -503,7 +506,17 @@ def run_images(estimator: Any, images: Sequence[Path], out_dir: Path, opts: Outp
         if "ply" in plans[i]:
             cam, cam_notes = pointcloud_camera(estimator.card, (depth.shape[1], depth.shape[0]),
                                                opts.fx, opts.fy, opts.cx, opts.cy)
-        written = write_depth_outputs(plans[i], image, depth, estimator.card, opts, cam)
+        written = {}  # type: Dict[str, str]
+        try:
+            write_depth_outputs(plans[i], image, depth, estimator.card, opts, cam, written)
+        except OutputError as exc:  # a full disk...: this item fails (its complete files stay), the run goes on
+            read_notes.pop(i, None)
+            res = ItemResult(str(images[i]), False, dict(written), error=str(exc), files=len(written),
+                             size_hw=tuple(depth.shape))
+            results[i] = res
+            if progress is not None:
+                progress(res)
+            return
         timings["write"] = (time.perf_counter() - t0) * 1e3  # the outputs only (the stream keeps this value)
         finite = depth[np.isfinite(depth)]
         res = ItemResult(str(images[i]), True, written,
@@ -572,9 +585,12 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
             writers["side_by_side_video"].write(side_by_side(image, color))
         if frame_opts is not None:
             names = output_names(FRAME_STEM % i, frame_opts)
-            written = write_depth_outputs({k: plan["frames_dir"] / v for k, v in names.items()}, image, depth,
-                                          estimator.card, frame_opts)
-            frame_files[0] += len(written)
+            written = {}  # type: Dict[str, str]
+            try:
+                write_depth_outputs({k: plan["frames_dir"] / v for k, v in names.items()}, image, depth,
+                                    estimator.card, frame_opts, written=written)
+            finally:  # a frame cut by a full disk: the files it did write are counted
+                frame_files[0] += len(written)
         timings["write"] = (time.perf_counter() - t0) * 1e3  # as run_images measures it: the outputs only
         finite = depth[np.isfinite(depth)]
         if finite.size:
@@ -584,6 +600,13 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
 
     try:
         stream = run_stream(estimator, source, sink, upsampling=opts.upsampling)
+    except OutputError as exc:  # a per-frame file could not be written (a full disk): this item fails
+        for w in writers.values():
+            w.abort()
+        report.items.append(ItemResult(source.name, False, {"frames_dir": str(plan["frames_dir"])}
+                                       if frame_files[0] else {}, error=str(exc), size_hw=tuple(source.size_hw),
+                                       files=frame_files[0]))
+        return report
     except BaseException:
         for w in writers.values():
             w.abort()
