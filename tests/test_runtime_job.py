@@ -216,3 +216,17 @@ def test_a_frame_file_that_cannot_be_written_fails_its_video_and_the_run_goes_on
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["clip_frames"]    # no video, no temporary file
     assert sorted(p.name for p in frames.iterdir()) == ["%06d%s" % (k, end) for k in range(3) for end in (
         ".npy", "_color.png", "_depth.png")][:-2]
+
+
+def test_the_closing_line_of_a_run_where_every_input_failed_says_why(tmp_path):
+    def outcome(*items):
+        report = batch.InferReport(str(tmp_path), items=list(items))
+        return job.InferOutcome(report, None, len(items), report.exit_code(), False)
+
+    unread = batch.ItemResult("a.png", False, error="cannot read a.png")
+    unwritten = batch.ItemResult("b.png", False, error="cannot write b.npy", size_hw=(48, 64))
+    assert outcome(unread, unread).failure() == "none of the 2 inputs could be read"
+    assert outcome(unread, unwritten).failure() == "none of the 2 inputs was written (see the lines above)"
+    assert outcome(unwritten, unwritten, unwritten).failure() == \
+        "none of the 3 inputs was written (see the lines above)"
+    assert outcome(unwritten).failure() == "cannot write b.npy"

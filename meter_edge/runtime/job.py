@@ -96,7 +96,11 @@ class InferOutcome:
                     % (len(items), self.count, cut))
         if self.exit_code == 2:
             items = self.report.items
-            return items[0].error if len(items) == 1 else "none of the %d inputs could be read" % len(items)
+            if len(items) == 1:
+                return items[0].error
+            if all(it.size_hw is None for it in items):  # none was read (an input read has its size)
+                return "none of the %d inputs could be read" % len(items)
+            return "none of the %d inputs was written (see the lines above)" % len(items)
         return None
 
 
