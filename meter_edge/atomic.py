@@ -26,15 +26,18 @@ def check_output_file(path: PathLike, overwrite: bool = False, option: str = "--
     existing file (unless ``overwrite``), a missing or unwritable parent folder. ``option`` names
     the flag in the messages; ``example`` is a file name to suggest when a folder was given."""
     p = Path(path).expanduser()
-    if p.is_dir():
-        raise OutputError("%s is a folder: give a file path such as %s" % (p, p / example))
-    if p.exists() and not overwrite:
-        raise OutputError("%s exists: pass --overwrite to replace it, or choose another %s" % (p, option))
-    parent = p.parent
-    if parent.exists() and not parent.is_dir():
-        raise OutputError("%s is a file, not a folder: choose another %s" % (parent, option))
-    if not parent.is_dir():
-        raise OutputError("folder %s does not exist: create it or choose another %s" % (parent, option))
+    try:  # a stat can fail beyond "missing": a name too long for the filesystem, a loop of links...
+        if p.is_dir():
+            raise OutputError("%s is a folder: give a file path such as %s" % (p, p / example))
+        if p.exists() and not overwrite:
+            raise OutputError("%s exists: pass --overwrite to replace it, or choose another %s" % (p, option))
+        parent = p.parent
+        if parent.exists() and not parent.is_dir():
+            raise OutputError("%s is a file, not a folder: choose another %s" % (parent, option))
+        if not parent.is_dir():
+            raise OutputError("folder %s does not exist: create it or choose another %s" % (parent, option))
+    except OSError as exc:
+        raise OutputError("cannot write %s (%s): choose another %s" % (p, exc.strerror or exc, option)) from None
     why = probe_writable(parent)
     if why is not None:
         raise OutputError("folder %s is not writable (%s): choose another %s" % (parent, why, option))
@@ -129,15 +132,17 @@ def os_errors_named(path: PathLike) -> Iterator[None]:
 @contextlib.contextmanager
 def atomic_path(path: PathLike) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; on success rename it onto ``path``, else delete it.
-    The rename's OSError (a folder with that name) is an OutputError naming ``path``."""
+    An OSError in the block or at the rename (a full disk, a folder with that name) is, once the
+    temporary file is gone, the one-line OutputError of :func:`output_error` naming ``path``."""
     tmp = temp_path_for(path)
     try:
         yield tmp
-        with os_errors_named(path):
-            os.replace(str(tmp), str(path))
-    except BaseException:
+        os.replace(str(tmp), str(path))
+    except BaseException as exc:
         if tmp.exists():
             tmp.unlink()
+        if isinstance(exc, OSError):
+            raise output_error(path, exc) from None
         raise
 
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
-from .atomic import check_output_file, temp_path_for, write_bytes_atomic as write_atomic
+from .atomic import check_output_file, output_error, temp_path_for, write_bytes_atomic as write_atomic
 from ._version import __version__
 from .cards import (CARD_METADATA_KEY, DEFAULT_DATASET, DEFAULT_OPSET, MAX_OPSET, MIN_OPSET, ModelCard,
                     card_for_weights, get_dataset, official_card)
@@ -319,6 +319,8 @@ def export_onnx(variant: str, *, dataset: Optional[str] = None, weights: Any = N
                 raise gate_mod.GateFailedError(report, out, kept_existing=out.exists())
         os.replace(str(tmp), str(out))
         write_atomic(side, (json.dumps(card.to_dict(), indent=2, sort_keys=True) + "\n").encode())
+    except OSError as exc:  # a full disk, a folder with the name...: one line naming the output (tmp removed below)
+        raise output_error(out, exc) from None
     finally:
         if tmp.exists():
             tmp.unlink()

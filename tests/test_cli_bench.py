@@ -180,6 +180,11 @@ def test_bench_refuses_an_output_folder_or_existing_file_before_measuring(tiny_m
     res = runner.invoke(app, base + ["--overwrite"])
     assert res.exit_code == 2
     _one_error_line(res, "--overwrite replaces the --output report, but no --output is given")
+    long = tmp_path / ("b" * 260 + ".json")     # a name over the filesystem's 255 bytes: ENAMETOOLONG at the stat
+    res = runner.invoke(app, base + ["--output", str(long)])
+    assert res.exit_code == 2
+    _one_error_line(res, "cannot write %s (File name too long): choose another --output" % long)
+    assert measured == []
     assert measured == []
     res = runner.invoke(app, base + ["--output", str(old), "--overwrite", "--json"])
     assert res.exit_code == 0, res.output

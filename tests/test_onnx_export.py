@@ -292,3 +292,25 @@ def test_bad_output_paths(tmp_path):
     assert existing.read_bytes() == b"keep me" and _files(tmp_path) == ["m.onnx"]
     r = export_onnx("test", random_init=True, input_size=(64, 64), output=existing, overwrite=True, gate=False)
     assert r.path == existing and onnx.load(str(existing)).graph.input[0].name == "image"
+
+
+def test_an_os_error_while_writing_the_output_is_one_line_naming_it(tmp_path, monkeypatch):
+    import errno
+    import re
+
+    long = tmp_path / ("x" * 260 + ".onnx")         # over the 255 bytes a name can have: ENAMETOOLONG at the stat
+    with pytest.raises(OutputError, match=r"^cannot write %s \(File name too long\): choose another --output$"
+                       % re.escape(str(long))):
+        export_onnx("test", random_init=True, input_size=(64, 64), output=long, gate=False)
+
+    def full(model, path, *a, **k):                 # a stand-in for a disk that fills up during onnx.save
+        with open(str(path), "wb") as f:
+            f.write(b"\x08\x07")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(onnx, "save", full)
+    out = tmp_path / "m.onnx"
+    with pytest.raises(OutputError, match=r"^cannot write %s \(No space left on device\): is the disk full\? free "
+                       r"space or choose another output folder$" % re.escape(str(out))):
+        export_onnx("test", random_init=True, input_size=(64, 64), output=out, gate=False)
+    assert _files(tmp_path) == []                   # no temporary file left

@@ -292,3 +292,15 @@ def test_sample_image_is_shipped_and_rebuilds_identically():
     assert int(np.abs(img.astype(int) - rgb.astype(int)).max()) <= 1  # same render (PNG is lossless)
     assert 1.9 < float(depth.min()) < float(depth.max()) <= 5.6
     assert "CC0" in (p.parent / "README.md").read_text()
+
+
+@pytest.mark.parametrize("exc", [OSError(27, "File too large"), OSError("307200 requested and 5088 written")])
+def test_an_os_error_in_an_atomic_path_block_is_a_full_disk_line_and_leaves_nothing(tmp_path, exc):
+    from meter_edge.atomic import atomic_path
+
+    with pytest.raises(OutputError, match=r"^cannot write %s \(%s\): is the disk full\? free space or choose another "
+                       r"output folder$" % (re.escape(str(tmp_path / "a.npz")), exc.strerror or exc)):
+        with atomic_path(tmp_path / "a.npz") as tmp:
+            tmp.write_bytes(b"PK")
+            raise exc
+    assert list(tmp_path.iterdir()) == []
