@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Union
 
-from .atomic import atomic_path
+from .atomic import DISK_FULL_ERRNOS, atomic_path
 from .cards import official_name
 from .errors import CheckpointError, DownloadError, UsageError, WeightsNotFoundError
 
@@ -199,6 +199,44 @@ def _unreachable_message(ckpt: OfficialCheckpoint, url: str, exc: BaseException)
             % (ckpt.name, url, reason, fetch_hint(ckpt, fetching=True)))
 
 
+def _cache_write_message(ckpt: OfficialCheckpoint, exc: OSError) -> str:
+    """Why the download could not be saved: the cache file (not the network) failed."""
+    if exc.errno is None or exc.errno in DISK_FULL_ERRNOS:  # no errno: a short write
+        advice = "is the disk full? free space, or set METER_EDGE_HOME to a folder on another disk"
+    else:
+        advice = "set METER_EDGE_HOME to a writable folder"
+    return ("cannot save %s to the cache file %s (%s): %s; nothing was saved"
+            % (ckpt.name, ckpt.cache_path, exc.strerror or exc, advice))
+
+
+class _CacheFile:
+    """The download's temporary file: an OSError while opening, writing or closing it is a
+    DownloadError saying so (never "you may be offline")."""
+
+    def __init__(self, ckpt: OfficialCheckpoint, path: Path) -> None:
+        self.ckpt = ckpt
+        try:
+            self._f = open(str(path), "wb")
+        except OSError as exc:
+            raise DownloadError(_cache_write_message(ckpt, exc)) from None
+
+    def write(self, data: bytes) -> None:
+        try:
+            self._f.write(data)
+        except OSError as exc:
+            raise DownloadError(_cache_write_message(self.ckpt, exc)) from None
+
+    def __enter__(self) -> "_CacheFile":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            self._f.close()  # flushes the last bytes
+        except OSError as err:
+            if exc[0] is None:
+                raise DownloadError(_cache_write_message(self.ckpt, err)) from None
+
+
 ProgressCallback = Callable[[int, Optional[int]], None]  # (bytes so far, total or None)
 
 
@@ -229,7 +267,8 @@ def fetch_checkpoint(name: str, *, force: bool = False, progress: Optional[Progr
     The download goes to a temporary file in the cache folder and is renamed only once the
     checksum matches, so an interrupted or corrupt download never leaves a file that looks
     valid. Raises DownloadError (offline, a file:// path that does not exist, HTTP error, fewer
-    bytes than the server's Content-Length, wrong checksum).
+    bytes than the server's Content-Length, wrong checksum, a cache file that cannot be written:
+    a full disk, no permission).
     """
     ckpt = get_official(name)
     dest = ckpt.cache_path
@@ -245,7 +284,7 @@ def fetch_checkpoint(name: str, *, force: bool = False, progress: Optional[Progr
     url = ckpt.url
     with atomic_path(dest) as tmp:  # renamed onto dest only if the block completes
         try:
-            with urllib.request.urlopen(url, timeout=timeout) as resp, open(str(tmp), "wb") as out:
+            with urllib.request.urlopen(url, timeout=timeout) as resp, _CacheFile(ckpt, tmp) as out:
                 total = resp.headers.get("Content-Length")
                 total = int(total) if total and total.isdigit() else None
                 done = 0
@@ -260,7 +299,7 @@ def fetch_checkpoint(name: str, *, force: bool = False, progress: Optional[Progr
         except urllib.error.HTTPError as exc:
             raise DownloadError("download of %s failed: HTTP %d from %s; %s"
                                 % (ckpt.name, exc.code, url, fetch_hint(ckpt, fetching=True))) from None
-        except (urllib.error.URLError, OSError, ValueError) as exc:
+        except (urllib.error.URLError, OSError, ValueError) as exc:  # the network's (the cache file's are raised)
             raise DownloadError(_unreachable_message(ckpt, url, exc)) from None
         if total is not None and done != total:  # the connection closed early: not another file
             raise DownloadError("incomplete download of %s (%d of %d bytes) from %s: retry, or %s; nothing was saved"

@@ -235,3 +235,32 @@ def test_cli_weights_messages_in_a_subprocess(meter_home, weights_mirror, tmp_pa
     r = run("info")  # a missing option with choices: one line, not one line per choice
     assert r.returncode == 2 and r.stderr == ("error: Missing option '--variant' / '-v'. Choose from: xxs, xs, s "
                                               "(see `meter-edge info --help`)\n")
+
+
+def test_a_cache_file_that_cannot_be_written_says_so_not_offline(meter_home, monkeypatch):
+    # A real full disk without root: a 1 MB file-size limit (SIGXFSZ ignored) makes the write fail with EFBIG.
+    code = ("import resource, runpy, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+            "resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 20, resource.RLIM_INFINITY)); "
+            "sys.argv = ['meter-edge', 'weights', 'fetch', 'nyu-xxs']; runpy.run_module('meter_edge', run_name='__main__')")
+    env = dict(os.environ, METER_EDGE_HOME=str(meter_home), METER_EDGE_WEIGHTS_URL=(SHARED / "weights").as_uri())
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    cache = meter_home / "weights" / "build_model_best_nyu_xxs"
+    assert r.returncode == 2 and r.stderr.splitlines() == [
+        "error: cannot save nyu-xxs to the cache file %s (File too large): is the disk full? free space, or set "
+        "METER_EDGE_HOME to a folder on another disk; nothing was saved" % cache], r.stderr
+    assert list((meter_home / "weights").iterdir()) == []       # no temporary file left
+
+    real_open = open
+
+    def denied(path, mode="r", *a, **k):                        # a stand-in for a cache folder made read-only
+        if "w" in mode and ".part" in str(path):
+            raise PermissionError(13, "Permission denied")
+        return real_open(path, mode, *a, **k)
+
+    monkeypatch.setenv("METER_EDGE_WEIGHTS_URL", (SHARED / "weights").as_uri())
+    monkeypatch.setattr("builtins.open", denied)
+    with pytest.raises(DownloadError) as info:
+        w.fetch("nyu-xxs")
+    assert str(info.value) == ("cannot save nyu-xxs to the cache file %s (Permission denied): set METER_EDGE_HOME "
+                               "to a writable folder; nothing was saved" % cache)
+    assert list((meter_home / "weights").iterdir()) == []
