@@ -24,7 +24,7 @@ limit would fail runs that fit.
 Host emulation: on a machine that is not the profile's board, onnxruntime's CPU provider runs
 with intra-op threads = min(profile cores, cores available) under the profile's memory budget;
 the report says ``emulated: true`` and "host figures, not device fps". On a Jetson (detected
-from $METER_EDGE_JETSON_MODEL, /proc/device-tree/model or /etc/nv_tegra_release: targets.detect_jetson)
+from $METER_EDGE_JETSON_MODEL (on aarch64), /proc/device-tree/model or /etc/nv_tegra_release: targets.detect_jetson)
 ``auto`` picks TensorRT at the profile's precision: native ``tensorrt`` when it and pycuda are
 importable (JetPack 5/6 with pycuda installed), else onnxruntime's TensorRT execution provider
 (JetPack 4.6's Python 3.8 container, where the tensorrt bindings do not exist) with its engine cache.
@@ -48,7 +48,8 @@ from .cards import DEFAULT_DATASET, official_name
 from .errors import BackendUnavailableError, BudgetExceededError, InputError, MeterEdgeError, UsageError
 from .runtime.backends import CPU_EP, CUDA_EP, TRT_EP
 from .runtime.models import cached_export_path
-from .targets import JETSON_MODEL_ENV, Profile, available_cores, detect_jetson, jetson_model_unknown, load_profile
+from .targets import (JETSON_MODEL_ENV, Profile, available_cores, detect_jetson, jetson_model_env_ignored,
+                      jetson_model_unknown, load_profile)
 
 BACKEND_CHOICES = ("auto", "onnxruntime", "tensorrt", "torch")
 HOST_NOTE = "host figures, not device fps"
@@ -537,6 +538,9 @@ def _run_note(run: _BenchRun, engine_built: Optional[bool] = None) -> str:
                      "to the board's model (docs/jetson.md)" % JETSON_MODEL_ENV)
     else:
         note = "%s: %s on %s" % (HOST_NOTE, _backend_label(choice), _host_label(device))
+    if jetson_model_env_ignored():
+        note += "; %s is ignored: this is not an aarch64 machine (%s), so not a Jetson" % (
+            JETSON_MODEL_ENV, platform.machine() or "?")
     if engine_built:
         note += "; this run built the TensorRT engine, so the peak memory includes the build: the next run loads " \
                 "the cached engine"

@@ -11,6 +11,7 @@ this process may run on) and ``memory.total_mb`` (MemTotal from /proc/meminfo).
 """
 import importlib.util
 import os
+import platform
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -391,17 +392,29 @@ JETSON_MODEL_ENV = "METER_EDGE_JETSON_MODEL"
 UNKNOWN_JETSON = "NVIDIA Jetson"
 
 
+def jetson_model_env() -> Optional[str]:
+    """$METER_EDGE_JETSON_MODEL as given (stripped), or None when unset or empty."""
+    return os.environ.get(JETSON_MODEL_ENV, "").strip() or None
+
+
+def jetson_model_env_ignored() -> bool:
+    """True when $METER_EDGE_JETSON_MODEL is set on a machine that is not aarch64 (every Jetson
+    is): :func:`detect_jetson` ignores it there, so an x86 host never passes for a board."""
+    return jetson_model_env() is not None and platform.machine() != "aarch64"
+
+
 def detect_jetson() -> Optional[str]:
     """The board's model string when this is a Jetson (L4T), else None.
 
     Reads $METER_EDGE_JETSON_MODEL first (:data:`JETSON_MODEL_ENV`, set where /proc/device-tree is
-    hidden, as in a Docker container), then /proc/device-tree/model (e.g. "NVIDIA Jetson Nano
+    hidden, as in a Docker container; honoured only on an aarch64 machine, see
+    :func:`jetson_model_env_ignored`), then /proc/device-tree/model (e.g. "NVIDIA Jetson Nano
     Developer Kit"), and falls back to /etc/nv_tegra_release, which every L4T image carries (also
     inside l4t-base containers) but which does not name the board: "NVIDIA Jetson (L4T ...)", see
     :func:`jetson_model_unknown`.
     """
-    override = os.environ.get(JETSON_MODEL_ENV, "").strip()
-    if override:
+    override = jetson_model_env()
+    if override and not jetson_model_env_ignored():
         return override
     model = None
     try:

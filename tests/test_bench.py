@@ -479,6 +479,24 @@ def test_an_unknown_jetson_is_an_emulation_whose_note_names_the_variable(tiny_mo
     assert "unknown" not in run_benchmark("host", model=tiny_model, runs=2, warmup=0).note   # not a Jetson profile
 
 
+def test_the_board_variable_on_an_x86_host_is_ignored_and_the_note_says_so(tiny_model, monkeypatch):
+    from meter_edge import targets
+
+    _stub_child(monkeypatch)
+    monkeypatch.setattr(targets.platform, "machine", lambda: "x86_64")
+    monkeypatch.setenv("METER_EDGE_JETSON_MODEL", "NVIDIA Jetson Nano Developer Kit")
+    monkeypatch.setattr(targets.os.path, "exists", lambda p, real=targets.os.path.exists:
+                        False if p == "/etc/nv_tegra_release" else real(p))
+    ignored = ("; METER_EDGE_JETSON_MODEL is ignored: this is not an aarch64 machine (x86_64), so not a Jetson")
+    for profile in ("jetson-nano", "host"):
+        r = run_benchmark(profile, model=tiny_model, runs=2, warmup=0)
+        assert r.device.startswith("host ") and "Jetson" not in r.device
+        assert "measured on the device" not in r.note and r.note.count(ignored) == 1, r.note
+        assert r.note.startswith("host figures, not device fps") and "\n" not in r.note
+    monkeypatch.delenv("METER_EDGE_JETSON_MODEL")
+    assert "ignored" not in run_benchmark("jetson-nano", model=tiny_model, runs=2, warmup=0).note
+
+
 def test_auto_takes_the_trt_ep_where_tensorrt_imports_without_pycuda(monkeypatch):
     # JetPack 5/6: python3-libnvinfer without pycuda. Native TensorRT cannot run, so auto does not pick it.
     import importlib.util

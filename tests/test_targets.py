@@ -263,6 +263,7 @@ def test_detect_jetson_falls_back_to_nv_tegra_release_without_naming_the_board(b
 
 
 def test_the_environment_names_the_board_first(board_files, monkeypatch):
+    monkeypatch.setattr(targets.platform, "machine", lambda: "aarch64")   # every Jetson
     board_files["/etc/nv_tegra_release"] = NV_TEGRA_RELEASE          # the container: no device tree
     monkeypatch.setenv("METER_EDGE_JETSON_MODEL", "NVIDIA Jetson Nano Developer Kit")
     assert targets.JETSON_MODEL_ENV == "METER_EDGE_JETSON_MODEL"
@@ -274,6 +275,19 @@ def test_the_environment_names_the_board_first(board_files, monkeypatch):
     assert targets.detect_jetson() == "NVIDIA Jetson TX1"
     monkeypatch.setenv("METER_EDGE_JETSON_MODEL", "")                 # empty: not set
     assert targets.detect_jetson() == "NVIDIA Jetson TX1"
+
+
+@pytest.mark.parametrize("machine", ["x86_64", "AMD64", "armv7l", ""])
+def test_the_environment_is_ignored_on_a_machine_that_is_not_aarch64(board_files, monkeypatch, machine):
+    monkeypatch.setattr(targets.platform, "machine", lambda: machine)
+    monkeypatch.setenv("METER_EDGE_JETSON_MODEL", "NVIDIA Jetson Nano Developer Kit")
+    assert targets.detect_jetson() is None and default_profile_name() == "host"
+    assert targets.jetson_model_env_ignored()
+    monkeypatch.setattr(targets.platform, "machine", lambda: "aarch64")
+    assert targets.detect_jetson() == "NVIDIA Jetson Nano Developer Kit" and not targets.jetson_model_env_ignored()
+    monkeypatch.setattr(targets.platform, "machine", lambda: machine)
+    monkeypatch.delenv("METER_EDGE_JETSON_MODEL")
+    assert not targets.jetson_model_env_ignored()
 
 
 def test_detect_jetson_on_a_host(board_files):
