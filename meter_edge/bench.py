@@ -628,7 +628,7 @@ def _torch_model_args(card, variant: Optional[str], dataset: Optional[str], weig
         weights = official_name(ds, variant)
     if weights == "random":
         weights = None
-    return variant, ds, weights, weights or "random init", (int(size[0]), int(size[1]))
+    return variant, ds, weights, weights or RANDOM_INIT, (int(size[0]), int(size[1]))
 
 
 def _weights_card(weights: Optional[str], variant: Optional[str], dataset: Optional[str], *, known: bool = True):
@@ -672,7 +672,7 @@ def export_for_bench(variant: str, dataset: str, *, weights: Optional[str] = Non
     official_cached = v != "test" and _official_cached(official_name(ds, v))
     random_init = weights == "random" or (weights is None and not official_cached)
     if random_init:
-        label, tag, w = "random init", "random", None
+        label, tag, w = RANDOM_INIT, "random", None
     elif weights is None:
         label = tag = official_name(ds, v)
         w = label
@@ -701,23 +701,41 @@ def export_for_bench(variant: str, dataset: str, *, weights: Optional[str] = Non
     return Path(result.path), label
 
 
+# The weights label of untrained weights (export_for_bench, the torch backend): "checkpoint" null in the report.
+RANDOM_INIT = "random init"
+
+
+def _summary_without_card(path: Optional[Path]) -> Dict[str, Any]:
+    """ModelCard.summary's keys, None-filled (its path), for a model without a card."""
+    from .cards import official_card
+
+    out = dict.fromkeys(official_card(DEFAULT_VARIANT, DEFAULT_DATASET).summary())  # type: Dict[str, Any]
+    out["path"] = str(path) if path else None
+    return out
+
+
 def model_facts(card, path: Optional[Path], variant: Optional[str], dataset: Optional[str],
                 size: Optional[Sequence[int]], weights_label: Optional[str], *, count: bool = False,
                 precision: Optional[str] = None) -> Dict[str, Any]:
-    """Model size, parameters, MACs and precision (the card's) for the report.
+    """The report's ``model``: ``card.summary(path)`` (the keys infer and eval give; None-filled
+    without a card) with what this run says over it (``variant``, ``dataset``, ``size``,
+    ``precision``, the ``weights_label``; random init is checkpoint None), then the model's
+    size, parameters and MACs.
 
     With ``count`` and torch installed, parameters and MACs are counted with meter_edge.macs (a
     forward pass: torch is imported). Otherwise nothing imports torch: parameters come from the
     variant table and MACs from the paper's table at the paper's input size, else None.
     ``macs_source`` says which.
     """
-    variant = variant or (card.variant if card is not None else None)
-    dataset = dataset or (card.dataset if card is not None else None)
-    out = {"path": str(path) if path else None,
-           "variant": variant, "dataset": dataset, "input_size": list(size) if size else None,
-           "precision": precision if precision is not None else (card.precision if card is not None else None),
-           "checkpoint": weights_label or (card.checkpoint if card is not None and card.checkpoint else None),
-           "bytes": path.stat().st_size if path else None, "params": None, "macs_g": None, "macs_paper_g": None, "macs_source": None}
+    out = card.summary(path) if card is not None else _summary_without_card(path)
+    overrides = {"variant": variant, "dataset": dataset, "input_size": list(size) if size else None,
+                 "precision": precision, "checkpoint": weights_label}  # type: Dict[str, Any]
+    out.update((k, v) for k, v in overrides.items() if v is not None)
+    if weights_label == RANDOM_INIT:
+        out["checkpoint"] = None
+    out.update(bytes=path.stat().st_size if path else None, params=None, macs_g=None, macs_paper_g=None,
+               macs_source=None)
+    variant, dataset = out["variant"], out["dataset"]
     if variant is None or size is None:
         return out
     import importlib.util

@@ -89,7 +89,7 @@ def test_default_is_xxs_exported_once_into_the_cache(meter_home):
     path = Path(r.model["path"])
     assert path.parent == Path(str(meter_home)) / "models"
     assert path.name == "meter_xxs_nyu_192x256_fp32_random_x%s.onnx" % exporter_fingerprint()
-    assert r.model["checkpoint"] == "random init" and r.paper_fps == 23.2 and r.input_shape == [1, 3, 192, 256]
+    assert r.model["checkpoint"] is None and r.paper_fps == 23.2 and r.input_shape == [1, 3, 192, 256]
     assert r.paper_power == "5 W" and r.to_dict()["paper_power"] == "5 W"  # the Nano's power as the paper lists it
     assert "paper_power_mode" not in r.to_dict()
     assert r.within_budget and r.torch_in_process is False
@@ -283,6 +283,29 @@ def test_model_facts_of_an_onnx_file_come_from_the_tables():
     assert f["macs_source"].startswith("paper table")
     off = model_facts(card, None, None, None, (128, 160), None)      # off the paper's size: no MAC figure
     assert off["params"] == 713_464 and off["macs_paper_g"] is None and off["macs_source"] is None
+
+
+def test_model_facts_start_from_the_cards_summary_and_random_init_is_no_checkpoint(tmp_path):
+    import dataclasses
+
+    from meter_edge.bench import RANDOM_INIT, model_facts
+    from meter_edge.cards import official_card
+
+    card = official_card("xxs", "kitti")
+    onnx_file = tmp_path / "m.onnx"
+    onnx_file.write_bytes(b"12345")
+    extra = ["bytes", "params", "macs_g", "macs_paper_g", "macs_source"]
+    f = model_facts(card, onnx_file, None, None, (192, 636), None)
+    assert list(f) == list(card.summary(onnx_file)) + extra                 # the keys infer and eval give, in order
+    assert {k: f[k] for k in card.summary()} == card.summary(onnx_file) and f["bytes"] == 5
+    random = dataclasses.replace(card, checkpoint=None, random_init_seed=0)  # as a --random-init export's card
+    for c in (random, None):                                               # a random-init card, and no card
+        r = model_facts(c, None, "xxs", "nyu", (192, 256), RANDOM_INIT, precision="fp16")
+        assert r["checkpoint"] is None and (r["variant"], r["dataset"], r["input_size"], r["precision"]) == (
+            "xxs", "nyu", [192, 256], "fp16")
+        assert list(r) == list(card.summary()) + extra
+    bare = model_facts(None, None, None, None, None, None)
+    assert bare == dict.fromkeys(list(card.summary()) + extra)
 
 
 def test_torch_backend_on_a_cardless_file_says_to_pass_the_variant(tiny_model, tmp_path):
