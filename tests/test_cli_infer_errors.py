@@ -310,6 +310,9 @@ def test_a_video_in_an_input_folder_is_noted_not_silently_skipped(nyu_xxs_onnx, 
     r = infer(photos, "--model", nyu_xxs_onnx, "-o", tmp_path / "o2", "--json")
     assert r.exit_code == 0 and json.loads(r.stdout)["notes"] == [note]     # in the report too
     (photos / "a.png").unlink()
+    refused(infer(photos, "--model", nyu_xxs_onnx, "-o", tmp_path / "o4"),
+            "folder %s holds 1 video and no images: a folder gives its images; pass the video as a file, e.g. %s"
+            % (photos, photos / "clip.avi"), out=tmp_path / "o4")
     make_video(photos / "clip2.avi")
     refused(infer(photos, "--model", nyu_xxs_onnx, "-o", tmp_path / "o3"),
             "folder %s holds 2 videos and no images: a folder gives its images; pass the videos as files, e.g. %s"

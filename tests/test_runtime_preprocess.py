@@ -6,7 +6,7 @@ import pytest
 
 from meter_edge.cards import official_card
 from meter_edge.runtime.io import read_image
-from meter_edge.runtime.preprocess import normalize, preprocess, resize_rgb
+from meter_edge.runtime.preprocess import GRAYSCALE_WARNING, normalize, preprocess, resize_rgb
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
@@ -55,4 +55,5 @@ def test_an_8_bit_gray_image_takes_exactly_the_colour_path(tmp_path, dataset):
     assert read_image(path).ndim == 2
     for g in got:
         np.testing.assert_array_equal(g, ref)
-    assert [str(w.message).split(":")[0] for w in seen] == ["grayscale input"] * 2
+    assert [str(w.message) for w in seen] == [GRAYSCALE_WARNING] * 2
+    assert GRAYSCALE_WARNING == "grayscale input: replicating it to 3 channels; METER was trained on colour images"

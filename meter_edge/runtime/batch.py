@@ -122,9 +122,9 @@ def collect_inputs(inputs: Sequence[PathLike], camera: Optional[int] = None) -> 
             found = _images_in_folder(p)
             videos = _videos_in_folder(p)
             if videos and not found:
-                raise InputError("folder %s holds %d video%s and no images: a folder gives its images; pass the "
-                                 "video%s as files, e.g. %s" % (p, len(videos), "" if len(videos) == 1 else "s",
-                                                                "" if len(videos) == 1 else "s", videos[0]))
+                raise InputError("folder %s holds %s and no images: a folder gives its images; pass the %s, e.g. %s"
+                                 % (p, "1 video" if len(videos) == 1 else "%d videos" % len(videos),
+                                    "video as a file" if len(videos) == 1 else "videos as files", videos[0]))
             if videos:
                 plan.notes.append("%s: %d video%s not read (a folder gives its images; name a video to run it, "
                                   "e.g. %s)" % (p, len(videos), "" if len(videos) == 1 else "s", videos[0]))

@@ -17,6 +17,8 @@ try:  # cv2 is a hard dependency of the runtime; imported here so errors name it
 except ImportError:  # pragma: no cover - exercised only on broken installs
     cv2 = None
 
+# The warning a grayscale input gets (both entry points); infer filters it by its "grayscale input" start.
+GRAYSCALE_WARNING = "grayscale input: replicating it to 3 channels; METER was trained on colour images"
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 
@@ -48,8 +50,7 @@ def to_rgb_float(image: np.ndarray, bgr: bool = False) -> np.ndarray:
     if a.ndim == 3 and a.shape[2] == 1:
         a = a[:, :, 0]
     if a.ndim == 2:
-        warnings.warn("grayscale input: replicating it to 3 channels; METER was trained on colour images",
-                      stacklevel=2)
+        warnings.warn(GRAYSCALE_WARNING, stacklevel=2)
         a = np.repeat(a[:, :, None], 3, axis=2)
     elif a.ndim != 3 or a.shape[2] not in (3, 4):
         raise InputError("image of shape %s is not HxW, HxWx3 or HxWx4" % (a.shape,))
@@ -119,8 +120,7 @@ def preprocess(image: np.ndarray, card: ModelCard, bgr: bool = False) -> np.ndar
     if a.dtype == np.uint8 and a.ndim == 3 and a.shape[2] == 1:
         a = a[:, :, 0]
     if a.dtype == np.uint8 and a.ndim == 2:
-        warnings.warn("grayscale input: replicating it to 3 channels; METER was trained on colour images",
-                      stacklevel=2)
+        warnings.warn(GRAYSCALE_WARNING, stacklevel=2)
         a = np.repeat(a[:, :, None], 3, axis=2)
     if a.dtype == np.uint8 and a.ndim == 3 and a.shape[2] in (3, 4):
         a = a[:, :, :3]
