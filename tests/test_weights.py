@@ -241,7 +241,8 @@ def test_a_cache_file_that_cannot_be_written_says_so_not_offline(meter_home, mon
     # A real full disk without root: a 1 MB file-size limit (SIGXFSZ ignored) makes the write fail with EFBIG.
     code = ("import resource, runpy, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
             "resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 20, resource.RLIM_INFINITY)); "
-            "sys.argv = ['meter-edge', 'weights', 'fetch', 'nyu-xxs']; runpy.run_module('meter_edge', run_name='__main__')")
+            "sys.argv = ['meter-edge', 'weights', 'fetch', 'nyu-xxs']; "
+            "runpy.run_module('meter_edge', run_name='__main__')")
     env = dict(os.environ, METER_EDGE_HOME=str(meter_home), METER_EDGE_WEIGHTS_URL=(SHARED / "weights").as_uri())
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     cache = meter_home / "weights" / "build_model_best_nyu_xxs"
