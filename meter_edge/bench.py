@@ -24,7 +24,7 @@ limit would fail runs that fit.
 Host emulation: on a machine that is not the profile's board, onnxruntime's CPU provider runs
 with intra-op threads = min(profile cores, cores available) under the profile's memory budget;
 the report says ``emulated: true`` and "host figures, not device fps". On a Jetson (detected
-from $METER_EDGE_JETSON_MODEL, /proc/device-tree/model or /etc/nv_tegra_release: targets.detect_jetson)
+from $METER_EDGE_JETSON_MODEL (on aarch64), /proc/device-tree/model or /etc/nv_tegra_release: targets.detect_jetson)
 ``auto`` picks TensorRT at the profile's precision: native ``tensorrt`` when it and pycuda are
 importable (JetPack 5/6 with pycuda installed), else onnxruntime's TensorRT execution provider
 (JetPack 4.6's Python 3.8 container, where the tensorrt bindings do not exist) with its engine cache.
@@ -48,7 +48,8 @@ from .cards import DEFAULT_DATASET, official_name
 from .errors import BackendUnavailableError, BudgetExceededError, InputError, MeterEdgeError, UsageError
 from .runtime.backends import CPU_EP, CUDA_EP, TRT_EP
 from .runtime.models import cached_export_path
-from .targets import JETSON_MODEL_ENV, Profile, available_cores, detect_jetson, jetson_model_unknown, load_profile
+from .targets import (JETSON_MODEL_ENV, Profile, available_cores, detect_jetson, jetson_model_env_ignored,
+                      jetson_model_unknown, load_profile)
 
 BACKEND_CHOICES = ("auto", "onnxruntime", "tensorrt", "torch")
 HOST_NOTE = "host figures, not device fps"
@@ -537,6 +538,9 @@ def _run_note(run: _BenchRun, engine_built: Optional[bool] = None) -> str:
                      "to the board's model (docs/jetson.md)" % JETSON_MODEL_ENV)
     else:
         note = "%s: %s on %s" % (HOST_NOTE, _backend_label(choice), _host_label(device))
+    if jetson_model_env_ignored():
+        note += "; %s is ignored: this is not an aarch64 machine (%s), so not a Jetson" % (
+            JETSON_MODEL_ENV, platform.machine() or "?")
     if engine_built:
         note += "; this run built the TensorRT engine, so the peak memory includes the build: the next run loads " \
                 "the cached engine"
@@ -624,7 +628,7 @@ def _torch_model_args(card, variant: Optional[str], dataset: Optional[str], weig
         weights = official_name(ds, variant)
     if weights == "random":
         weights = None
-    return variant, ds, weights, weights or "random init", (int(size[0]), int(size[1]))
+    return variant, ds, weights, weights or RANDOM_INIT, (int(size[0]), int(size[1]))
 
 
 def _weights_card(weights: Optional[str], variant: Optional[str], dataset: Optional[str], *, known: bool = True):
@@ -668,7 +672,7 @@ def export_for_bench(variant: str, dataset: str, *, weights: Optional[str] = Non
     official_cached = v != "test" and _official_cached(official_name(ds, v))
     random_init = weights == "random" or (weights is None and not official_cached)
     if random_init:
-        label, tag, w = "random init", "random", None
+        label, tag, w = RANDOM_INIT, "random", None
     elif weights is None:
         label = tag = official_name(ds, v)
         w = label
@@ -697,23 +701,41 @@ def export_for_bench(variant: str, dataset: str, *, weights: Optional[str] = Non
     return Path(result.path), label
 
 
+# The weights label of untrained weights (export_for_bench, the torch backend): "checkpoint" null in the report.
+RANDOM_INIT = "random init"
+
+
+def _summary_without_card(path: Optional[Path]) -> Dict[str, Any]:
+    """ModelCard.summary's keys, None-filled (its path), for a model without a card."""
+    from .cards import official_card
+
+    out = dict.fromkeys(official_card(DEFAULT_VARIANT, DEFAULT_DATASET).summary())  # type: Dict[str, Any]
+    out["path"] = str(path) if path else None
+    return out
+
+
 def model_facts(card, path: Optional[Path], variant: Optional[str], dataset: Optional[str],
                 size: Optional[Sequence[int]], weights_label: Optional[str], *, count: bool = False,
                 precision: Optional[str] = None) -> Dict[str, Any]:
-    """Model size, parameters, MACs and precision (the card's) for the report.
+    """The report's ``model``: ``card.summary(path)`` (the keys infer and eval give; None-filled
+    without a card) with what this run says over it (``variant``, ``dataset``, ``size``,
+    ``precision``, the ``weights_label``; random init is checkpoint None), then the model's
+    size, parameters and MACs.
 
     With ``count`` and torch installed, parameters and MACs are counted with meter_edge.macs (a
     forward pass: torch is imported). Otherwise nothing imports torch: parameters come from the
     variant table and MACs from the paper's table at the paper's input size, else None.
     ``macs_source`` says which.
     """
-    variant = variant or (card.variant if card is not None else None)
-    dataset = dataset or (card.dataset if card is not None else None)
-    out = {"path": str(path) if path else None,
-           "variant": variant, "dataset": dataset, "input_size": list(size) if size else None,
-           "precision": precision if precision is not None else (card.precision if card is not None else None),
-           "checkpoint": weights_label or (card.checkpoint if card is not None and card.checkpoint else None),
-           "bytes": path.stat().st_size if path else None, "params": None, "macs_g": None, "macs_paper_g": None, "macs_source": None}
+    out = card.summary(path) if card is not None else _summary_without_card(path)
+    overrides = {"variant": variant, "dataset": dataset, "input_size": list(size) if size else None,
+                 "precision": precision, "checkpoint": weights_label}  # type: Dict[str, Any]
+    out.update((k, v) for k, v in overrides.items() if v is not None)
+    if weights_label == RANDOM_INIT:
+        out["checkpoint"] = None
+    out.update(bytes=path.stat().st_size if path else None, params=None, macs_g=None, macs_paper_g=None,
+               macs_source=None)
+    variant, dataset = out["variant"], out["dataset"]
     if variant is None or size is None:
         return out
     import importlib.util

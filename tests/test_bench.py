@@ -89,7 +89,7 @@ def test_default_is_xxs_exported_once_into_the_cache(meter_home):
     path = Path(r.model["path"])
     assert path.parent == Path(str(meter_home)) / "models"
     assert path.name == "meter_xxs_nyu_192x256_fp32_random_x%s.onnx" % exporter_fingerprint()
-    assert r.model["checkpoint"] == "random init" and r.paper_fps == 23.2 and r.input_shape == [1, 3, 192, 256]
+    assert r.model["checkpoint"] is None and r.paper_fps == 23.2 and r.input_shape == [1, 3, 192, 256]
     assert r.paper_power == "5 W" and r.to_dict()["paper_power"] == "5 W"  # the Nano's power as the paper lists it
     assert "paper_power_mode" not in r.to_dict()
     assert r.within_budget and r.torch_in_process is False
@@ -285,6 +285,29 @@ def test_model_facts_of_an_onnx_file_come_from_the_tables():
     assert off["params"] == 713_464 and off["macs_paper_g"] is None and off["macs_source"] is None
 
 
+def test_model_facts_start_from_the_cards_summary_and_random_init_is_no_checkpoint(tmp_path):
+    import dataclasses
+
+    from meter_edge.bench import RANDOM_INIT, model_facts
+    from meter_edge.cards import official_card
+
+    card = official_card("xxs", "kitti")
+    onnx_file = tmp_path / "m.onnx"
+    onnx_file.write_bytes(b"12345")
+    extra = ["bytes", "params", "macs_g", "macs_paper_g", "macs_source"]
+    f = model_facts(card, onnx_file, None, None, (192, 636), None)
+    assert list(f) == list(card.summary(onnx_file)) + extra                 # the keys infer and eval give, in order
+    assert {k: f[k] for k in card.summary()} == card.summary(onnx_file) and f["bytes"] == 5
+    random = dataclasses.replace(card, checkpoint=None, random_init_seed=0)  # as a --random-init export's card
+    for c in (random, None):                                               # a random-init card, and no card
+        r = model_facts(c, None, "xxs", "nyu", (192, 256), RANDOM_INIT, precision="fp16")
+        assert r["checkpoint"] is None and (r["variant"], r["dataset"], r["input_size"], r["precision"]) == (
+            "xxs", "nyu", [192, 256], "fp16")
+        assert list(r) == list(card.summary()) + extra
+    bare = model_facts(None, None, None, None, None, None)
+    assert bare == dict.fromkeys(list(card.summary()) + extra)
+
+
 def test_torch_backend_on_a_cardless_file_says_to_pass_the_variant(tiny_model, tmp_path):
     from conftest import cardless_copy
 
@@ -477,6 +500,24 @@ def test_an_unknown_jetson_is_an_emulation_whose_note_names_the_variable(tiny_mo
     other = run_benchmark("jetson-nano", model=tiny_model, runs=2, warmup=0)
     assert other.emulated and "unknown" not in other.note and "METER_EDGE_JETSON_MODEL" not in other.note
     assert "unknown" not in run_benchmark("host", model=tiny_model, runs=2, warmup=0).note   # not a Jetson profile
+
+
+def test_the_board_variable_on_an_x86_host_is_ignored_and_the_note_says_so(tiny_model, monkeypatch):
+    from meter_edge import targets
+
+    _stub_child(monkeypatch)
+    monkeypatch.setattr(targets.platform, "machine", lambda: "x86_64")
+    monkeypatch.setenv("METER_EDGE_JETSON_MODEL", "NVIDIA Jetson Nano Developer Kit")
+    monkeypatch.setattr(targets.os.path, "exists", lambda p, real=targets.os.path.exists:
+                        False if p == "/etc/nv_tegra_release" else real(p))
+    ignored = ("; METER_EDGE_JETSON_MODEL is ignored: this is not an aarch64 machine (x86_64), so not a Jetson")
+    for profile in ("jetson-nano", "host"):
+        r = run_benchmark(profile, model=tiny_model, runs=2, warmup=0)
+        assert r.device.startswith("host ") and "Jetson" not in r.device
+        assert "measured on the device" not in r.note and r.note.count(ignored) == 1, r.note
+        assert r.note.startswith("host figures, not device fps") and "\n" not in r.note
+    monkeypatch.delenv("METER_EDGE_JETSON_MODEL")
+    assert "ignored" not in run_benchmark("jetson-nano", model=tiny_model, runs=2, warmup=0).note
 
 
 def test_auto_takes_the_trt_ep_where_tensorrt_imports_without_pycuda(monkeypatch):
