@@ -47,6 +47,7 @@ def test_bench_human_output_and_report_file(tiny_model, tmp_path):
     assert "[EMULATED: host figures, not device fps]" in res.output
     assert "latency (ms)     mean" in res.output and "of 2100 MB budget: within budget" in res.output
     assert "trtexec" in res.output and "--fp16" in res.output   # what TensorRT would run on the TX1 (fp16 default)
+    assert res.output.count(", weights random init") == 1    # its card names no checkpoint: untrained weights
     saved = json.loads(report.read_text())
     assert saved["profile"] == "jetson-tx1" and len(saved["latencies_ms"]) == 3
 

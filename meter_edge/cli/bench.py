@@ -113,7 +113,8 @@ def _print_human(r: "b.BenchReport", output: Optional[Path]) -> None:
             "- (`meter-edge info --variant %s --input-size %s` counts them)" % (
                 m["variant"], "x".join(str(v) for v in m["input_size"]))
             if m.get("variant") in VARIANT_NAMES and m.get("input_size") else "-")
-    typer.echo("  model            %s, %s params, MACs %s, weights %s" % (size, params, macs, m.get("checkpoint") or "-"))
+    weights = m.get("checkpoint") or ("random init" if m.get("variant") else "-")  # a card without a checkpoint
+    typer.echo("  model            %s, %s params, MACs %s, weights %s" % (size, params, macs, weights))
     if m.get("path"):
         typer.echo("  file             %s" % m["path"])
     if r.trtexec:
