@@ -28,9 +28,10 @@ validation split or set, augmentation, loss weights; a custom log) for ``resume=
 takes every such option it leaves out (None) from there and refuses one given with another value
 (see :func:`resolve_config`; the log may move); ``<output>.log.jsonl`` gets one JSON object per
 event. A new run writes its log at its name from the start (``tail -f`` follows it); with
-``overwrite`` an earlier run's log is first moved to a hidden backup beside it, put back if the new
-run fails before its first checkpoint and deleted at it: such a failure leaves the earlier run's
-files as they were (and, without an earlier log, no log).
+``overwrite`` an earlier run's log is first renamed to ``<log>.previous``, put back if the new run
+fails before its first checkpoint and deleted at it: such a failure leaves the earlier run's files
+as they were (and, without an earlier log, no log). A run killed outright leaves ``.previous`` in
+sight, and the next run refuses to start until it is moved.
 
 Distributed: under ``torchrun`` (WORLD_SIZE > 1) training runs as DDP (gloo on CPU, NCCL on
 CUDA) with a DistributedSampler; ``batch_size`` is the global batch, split evenly across
@@ -51,7 +52,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from ._version import __version__
-from .atomic import atomic_path, check_output_file, temp_path_for, write_text_atomic
+from .atomic import atomic_path, check_output_file
 from .augment import NO_AUGMENT, AugmentConfig, augment, make_rng
 from .cards import (DATASETS, ModelCard, card_for_weights, checkpoint_card_path, get_dataset, official_card,
                     weights_have_card)
@@ -281,14 +282,23 @@ def save_atomic(obj: Any, path: Union[str, Path]) -> None:
     "[enforce fail at inline_container.cc...] unexpected pos", or an OSError) is an OutputError
     naming ``path``; the temporary file is removed."""
     with atomic_path(path) as tmp:
-        try:
-            with open(str(tmp), "wb") as f:
-                torch.save(obj, f)
-        except (RuntimeError, OSError) as exc:
-            lines = str(exc).strip().splitlines()
-            why = (exc.strerror if isinstance(exc, OSError) else None) or (lines[0] if lines else type(exc).__name__)
-            raise OutputError("cannot write %s (%s): is the disk full? free space or choose another output folder"
-                              % (path, why)) from None
+        _torch_save(obj, tmp, path)
+
+
+def _torch_save(obj: Any, tmp: Path, path: Union[str, Path]) -> None:
+    """torch.save ``obj`` into the temporary file ``tmp`` of ``path`` (see :func:`save_atomic`)."""
+    import errno
+
+    try:
+        with open(str(tmp), "wb") as f:
+            torch.save(obj, f)
+    except (RuntimeError, OSError) as exc:
+        lines = str(exc).strip().splitlines()
+        why = (exc.strerror if isinstance(exc, OSError) else None) or (lines[0] if lines else type(exc).__name__)
+        full = ("unexpected pos" in str(exc) if isinstance(exc, RuntimeError) else
+                exc.errno in (None, errno.ENOSPC, errno.EFBIG, errno.EDQUOT))
+        raise OutputError("cannot write %s (%s): %sfree space or choose another output folder"
+                          % (path, why, "is the disk full? " if full else "")) from None
 
 
 def load_resume_state(path: Union[str, Path], variant: str) -> Dict[str, Any]:
@@ -415,7 +425,7 @@ class _Progress:
     saved_epoch: int = 0  # the last epoch in the resume file (0: none)
     log: Optional[IO[str]] = None
     # A new run's log until its first checkpoint (None then, and on resume, which appends to the
-    # log), and the earlier run's log it replaced (--overwrite), kept under a hidden name until then.
+    # log), and the earlier run's log it replaced (--overwrite), kept as <log>.previous until then.
     log_new: Optional[Path] = None
     log_backup: Optional[Path] = None
 
@@ -454,7 +464,7 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     settings, before the data is opened), TrainingInterrupted (Ctrl-C: its message says how to
     continue), RankStoppedError (under torchrun, on a rank > 0 when rank 0 failed). A new run
     writes its log at its name from the start; one that fails before its first checkpoint leaves
-    no file, and an earlier run's files (--overwrite; its log from a hidden backup) as they were.
+    no file, and an earlier run's files (--overwrite; its log from <log>.previous) as they were.
     """
     _check_config(cfg)
     variant = get_variant(cfg.variant).name
@@ -534,7 +544,9 @@ def _interrupted(cfg: TrainConfig, resume_file: Path, saved_epoch: int) -> Train
         return TrainingInterrupted("interrupted before the first epoch was saved: nothing of this run was kept; "
                                    "run the command again")
     # --resume refuses --weights and --overwrite: the advice names what to drop.
-    if cfg.weights or cfg.overwrite:
+    if cfg.resume:
+        how = "again"
+    elif cfg.weights or cfg.overwrite:
         how = "with --resume%s%s" % (" instead of --weights %s" % cfg.weights if cfg.weights else "",
                                      ", without --overwrite" if cfg.overwrite else "")
     else:
@@ -739,25 +751,28 @@ def _validation_crop(cfg: TrainConfig, val_data: DepthDataset) -> str:
     return cfg.val_crop if cfg.val_crop is not None else (val_data.default_crop or "none")
 
 
+def previous_log_path(log_file: Path) -> Path:
+    """Where a new --overwrite run keeps the earlier run's log until its first checkpoint."""
+    return log_file.with_name(log_file.name + ".previous")
+
+
 def _open_log(log_file: Path, resume: bool) -> Tuple[IO[str], Optional[Path], Optional[Path]]:
     """(the log open for writing; ``log_file`` in a new run, else None; the backup of the earlier
     run's log it replaces, else None). On resume the log is appended to. A new run writes
-    ``log_file`` from the start; an earlier log there (--overwrite) is first renamed to a hidden
-    name beside it (:func:`atomic.temp_path_for`), deleted at the first checkpoint
-    (:func:`_finish_epoch`) or put back if the run fails before it (:func:`_undo_new_log`)."""
-    backup = None  # type: Optional[Path]
+    ``log_file`` from the start; an earlier log there (--overwrite) is first renamed to
+    :func:`previous_log_path`, deleted at the first checkpoint (:func:`_finish_epoch`) or put back
+    if the run fails before it (:func:`_undo_new_log`)."""
+    backup = None  # type: Optional[Path]  (a leftover <log>.previous is refused by _check_log)
     try:
         if resume:
             return open(str(log_file), "a"), None, None
         if log_file.is_file():
-            backup = temp_path_for(log_file)
+            backup = previous_log_path(log_file)
             os.replace(str(log_file), str(backup))
         return open(str(log_file), "w"), log_file, backup
     except OSError as exc:
         if backup is not None and backup.is_file() and not log_file.exists():
             os.replace(str(backup), str(log_file))
-        elif backup is not None and backup.is_file():
-            backup.unlink()  # (temp_path_for made it; the rename failed)
         raise OutputError("cannot write the log %s (%s): choose another --log"
                           % (log_file, exc.strerror or exc)) from None
 
@@ -822,8 +837,7 @@ def _finish_epoch(ctx: _RunContext, fit: _Fit, progress: _Progress, epoch: int, 
     improved = metric < progress.best_metric
     if improved:
         progress.best_metric, progress.best_epoch = metric, epoch
-        _save_best(fit.model, card, ctx.output)
-    _save_resume(ctx, fit, progress, epoch)
+    _save_epoch(ctx, fit, progress, epoch, improved)
     progress.saved_epoch = epoch
     if progress.log_new is not None:  # the first checkpoint of a new run: the earlier run's log goes
         if progress.log_backup is not None and progress.log_backup.is_file():
@@ -839,28 +853,28 @@ def _finish_epoch(ctx: _RunContext, fit: _Fit, progress: _Progress, epoch: int, 
     return record
 
 
-def _save_best(model: torch.nn.Module, card: ModelCard, output: Path) -> None:
-    """Write the best checkpoint at ``output`` and its card beside it."""
-    # Plain state dict in the official layout, CPU tensors, atomic: the authors'
-    # code and every meter-edge command load it as is.
-    save_atomic({k: v.detach().cpu() for k, v in model.state_dict().items()}, output)
-    # Its card beside it: export, check and eval read the dataset, input size
-    # and units from it (a KITTI-card run is not exported with NYU's card).
-    write_text_atomic(checkpoint_card_path(output), card.with_overrides(
-        checkpoint=str(output), checkpoint_sha256=sha256_file(output), precision="fp32").to_json()
-        + "\n")
-
-
-def _save_resume(ctx: _RunContext, fit: _Fit, progress: _Progress, epoch: int) -> None:
-    """Write the resume file: model, optimizer, scheduler, progress and the run's settings after ``epoch``."""
-    card = ctx.card
-    save_atomic({"kind": RESUME_KIND, "variant": ctx.variant, "dataset": card.dataset, "epoch": epoch,
-                 "model": {k: v.detach().cpu() for k, v in fit.model.state_dict().items()},
-                 "optimizer": fit.optimizer.state_dict(), "scheduler": fit.scheduler.state_dict(),
-                 "best_metric": progress.best_metric, "best_epoch": progress.best_epoch,
-                 "input_size": list(card.input_size), "run": run_record(ctx.cfg, card, fit.loss_weights),
-                 "meter_edge_version": __version__},
-                ctx.resume_file)
+def _save_epoch(ctx: _RunContext, fit: _Fit, progress: _Progress, epoch: int, improved: bool) -> None:
+    """Write the resume file after ``epoch`` and, when it ``improved``, the best checkpoint and its
+    card: each to a temporary file first, renamed together once all are written, so that a failed
+    write (a full disk) changes none of them (an earlier run's files stay as they were)."""
+    state = {k: v.detach().cpu() for k, v in fit.model.state_dict().items()}
+    with contextlib.ExitStack() as written:  # on leaving: renamed (success) or removed (error), all of them
+        if improved:
+            # Plain state dict in the official layout, CPU tensors: the authors' code and every
+            # meter-edge command load it as is.
+            tmp = written.enter_context(atomic_path(ctx.output))
+            _torch_save(state, tmp, ctx.output)
+            # Its card beside it: export, check and eval read the dataset, input size and units
+            # from it (a KITTI-card run is not exported with NYU's card).
+            card_tmp = written.enter_context(atomic_path(checkpoint_card_path(ctx.output)))
+            card_tmp.write_text(ctx.card.with_overrides(checkpoint=str(ctx.output), checkpoint_sha256=sha256_file(tmp),
+                                                        precision="fp32").to_json() + "\n")
+        resume_tmp = written.enter_context(atomic_path(ctx.resume_file))
+        _torch_save({"kind": RESUME_KIND, "variant": ctx.variant, "dataset": ctx.card.dataset, "epoch": epoch,
+                     "model": state, "optimizer": fit.optimizer.state_dict(), "scheduler": fit.scheduler.state_dict(),
+                     "best_metric": progress.best_metric, "best_epoch": progress.best_epoch,
+                     "input_size": list(ctx.card.input_size), "run": run_record(ctx.cfg, ctx.card, fit.loss_weights),
+                     "meter_edge_version": __version__}, resume_tmp, ctx.resume_file)
 
 
 def run_record(cfg: TrainConfig, card: ModelCard, loss_weights: LossWeights) -> Dict[str, Any]:
@@ -1082,6 +1096,9 @@ def _check_log(cfg: TrainConfig, output: Path, resume_file: Path) -> Path:
             raise UsageError("--log %s is where the %s goes: choose another --log"
                              % (log_file, taken[log_file.resolve()]))
     check_output_file(log_file, overwrite=cfg.overwrite or cfg.resume, option="--log", example="train.log.jsonl")
+    if not cfg.resume and previous_log_path(log_file).exists():
+        raise OutputError("%s exists: the log of an earlier run, set aside by a run that did not finish; move it "
+                          "back to %s (or away) first" % (previous_log_path(log_file), log_file.name))
     return log_file
 
 

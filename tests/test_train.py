@@ -17,7 +17,7 @@ from meter_edge.cli import app
 from meter_edge.datasets import open_dataset
 from meter_edge.evaluate import TorchPredictor, evaluate
 from meter_edge.model import METER, create_model
-from meter_edge.errors import UsageError
+from meter_edge.errors import OutputError, UsageError
 from meter_edge.train import TrainConfig, load_resume_state, masked_area_resize, resolve_config, train
 from meter_edge.variants import TEST_VARIANT
 
@@ -370,6 +370,10 @@ def test_resume_without_output_finds_the_run_by_its_default_name(tmp_path, monke
     r = runner.invoke(app, resume)
     assert r.exit_code == 2 and r.stderr == ("error: several resume files (meter_xxs_nyu.pt.resume, "
                                              "meter_xxs_kitti.pt.resume): pass --output of the run to continue\n")
+    # --dataset says which: the name of that dataset's run (as the Ctrl-C advice has it).
+    r = runner.invoke(app, [a if a != "2" else "3" for a in resume] + ["--dataset", "kitti", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["output"] == "meter_xxs_kitti.pt" and json.loads(r.stdout)["epochs_run"] == 1
 
 
 def test_resume_refuses_options_that_differ_from_the_run(tmp_path, monkeypatch):
@@ -525,7 +529,7 @@ def test_the_same_weights_save_to_the_same_bytes(tmp_path):
 def test_a_full_disk_is_one_line_naming_the_file(tmp_path, monkeypatch):
     # torch.save on a full disk: a RuntimeError from its zip writer, after a whole epoch.
     import meter_edge.train as train_mod
-    from meter_edge.errors import OutputError
+
 
     def full(obj, f, *a, **k):
         f.write(b"PK")
@@ -706,7 +710,7 @@ def test_a_failed_overwrite_run_leaves_the_previous_run_intact(tmp_path):
 
     r = train(_cfg(out, epochs=1, overwrite=True, seed=1), on_step=on_step)
     backups = [n for n in seen["names"] if n not in before]
-    assert len(backups) == 1 and re.fullmatch(r"\.o\.pt\.log\.\w+\.part\.jsonl", backups[0]), seen
+    assert backups == ["o.pt.log.jsonl.previous"], seen
     assert [json.loads(l)["event"] for l in seen["log"].splitlines()] == ["start"]       # the new run's, in epoch 1
     assert (tmp_path / "o.pt.log.jsonl").read_bytes() != before["o.pt.log.jsonl"]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before)                  # no backup left
@@ -776,6 +780,10 @@ def test_an_interrupted_run_says_how_to_continue(tmp_path):
     with pytest.raises(TrainingInterrupted) as exc:
         train(_cfg(tmp_path / "i.pt", epochs=3, overwrite=True), on_step=stop_at(2))
     assert str(exc.value).endswith("continue with the same command with --resume, without --overwrite, from epoch 2")
+    with pytest.raises(TrainingInterrupted) as exc:       # a resumed run: the same command again
+        train(_cfg(tmp_path / "i.pt", epochs=4, resume=True), on_step=stop_at(3))
+    assert str(exc.value).endswith("(saved in %s): continue with the same command again, from epoch 3"
+                                   % (tmp_path / "i.pt.resume"))
 
 
 def test_the_cli_prints_the_interruption_line(tmp_path, monkeypatch):
@@ -864,3 +872,41 @@ def test_training_counts_the_depth_evaluation_counts(tmp_path):
     assert mask.shape == (1, 16, 16)
     assert not mask[0, :, :8].any() and mask[0, :, 8:].all()
     np.testing.assert_allclose(target[0, :, 8:].numpy(), 100.0)            # 1 m in cm
+
+
+def test_a_failed_first_checkpoint_changes_none_of_the_run_files(tmp_path, monkeypatch):
+    # The best checkpoint and its card written, then the resume file fails (a full disk): none of
+    # the three is renamed into place, so --overwrite leaves the earlier run whole and a new run
+    # leaves nothing.
+    import meter_edge.train as train_mod
+
+
+    out = tmp_path / "o.pt"
+    train(_cfg(out, epochs=1))
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    real = train_mod._torch_save
+
+    def resume_fails(obj, tmp, path):
+        if str(path).endswith(".resume"):
+            raise OutputError("cannot write %s (No space left on device): is the disk full?" % path)
+        real(obj, tmp, path)
+
+    monkeypatch.setattr(train_mod, "_torch_save", resume_fails)
+    with pytest.raises(OutputError, match="o.pt.resume"):
+        train(_cfg(out, epochs=1, overwrite=True, seed=1))
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    fresh = tmp_path / "new"
+    fresh.mkdir()
+    with pytest.raises(OutputError):
+        train(_cfg(fresh / "n.pt", epochs=1))
+    assert list(fresh.iterdir()) == []
+
+
+def test_a_log_set_aside_by_a_killed_run_is_not_overwritten(tmp_path):
+    out = tmp_path / "o.pt"
+    train(_cfg(out, epochs=1))
+    (tmp_path / "o.pt.log.jsonl.previous").write_text("the earlier run's log\n")   # as a SIGKILL leaves it
+    with pytest.raises(OutputError, match=r"o\.pt\.log\.jsonl\.previous exists: the log of an earlier run, set "
+                                          r"aside by a run that did not finish; move it back to o\.pt\.log\.jsonl"):
+        train(_cfg(out, epochs=1, overwrite=True))
+    assert (tmp_path / "o.pt.log.jsonl.previous").read_text() == "the earlier run's log\n"

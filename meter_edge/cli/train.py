@@ -116,8 +116,8 @@ def register(app: typer.Typer) -> None:
         fmt = c.enum_value(format)
         if output is not None:
             out = output
-        elif resume and not overwrite and not weights:  # (with them, train refuses the contradiction)
-            out = resume_output(c.enum_value(variant), fmt)
+        elif resume and not overwrite and not weights and dataset is None:  # (with those, train refuses)
+            out = resume_output(c.enum_value(variant), fmt)  # the run under whichever dataset's name it has
         else:
             out = default_output(c.enum_value(variant), c.enum_value(dataset), fmt, weights)
         cfg = TrainConfig(
