@@ -297,14 +297,15 @@ def evaluate_model(data: Union[str, Path], format: str, *, model: Optional[Union
         min_m = card.min_depth_m
     if not cap_m > min_m:
         raise UsageError("--cap %g must be above --min-depth %g (metres)" % (cap_m, min_m))
+    crop_given = crop is not None
     if crop is None:
         crop = ds.default_crop or "none"
     report = evaluate(ds, predictor, cap_m=cap_m, min_m=min_m, crop=crop, median_scaling=median_scaling,
                       limit=limit, progress=progress)
     report.protocol.update({"data": str(data), "format": fmt.name})
-    if CROP_DATASETS.get(crop, card.dataset) != card.dataset:
-        report.notes.append("--crop %s is a %s crop, and this model has the %s card: is that the crop you meant?"
-                            % (crop, {"kitti": "KITTI", "nyu": "NYU"}[CROP_DATASETS[crop]], card.dataset))
+    if crop_given and CROP_DATASETS.get(crop, card.dataset) != card.dataset:
+        report.notes.append("--crop %s is %s crop, and this model has the %s card: is that the crop you meant?"
+                            % (crop, {"kitti": "a KITTI", "nyu": "an NYU"}[CROP_DATASETS[crop]], card.dataset))
     if model is None and dataset is None and not weights_have_card(weights):
         report.notes.append("%s has neither an official checksum nor a model card (train writes one): evaluated with "
                             "the %s card, this data format's; pass --dataset if it was trained for another"

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The README's main job, on a bundled default: the official METER-XXS (NYU) checkpoint ->
 # ONNX behind the equivalence gate -> metric depth of the bundled sample image -> a Jetson Nano
-# emulation benchmark. Everything lands in ./demo-output and ./export.
+# emulation benchmark. The outputs land in ./demo-output and ./export, the checkpoint in
+# meter-edge's cache.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh

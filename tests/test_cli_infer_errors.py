@@ -409,6 +409,6 @@ def test_a_full_disk_fails_the_item_being_written_and_the_run_goes_on(nyu_xxs_on
     r = run(IMG1, IMG2, "--model", nyu_xxs_onnx, "-o", tmp_path / "o2")
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     lines = r.stderr.splitlines()
-    assert lines[-1] == "error: none of the 2 inputs was written (see the lines above)"
+    assert lines[-1] == "error: none of the 2 inputs was written completely (see the lines above)"
     assert sum(line.startswith("skipped: cannot write ") for line in lines) == 2
     assert not (tmp_path / "o2").exists()      # a new folder that received nothing is removed

@@ -422,3 +422,14 @@ def test_a_crop_of_the_other_dataset_is_noted(nyu_onnx):
     assert rep["protocol"]["crop"] == "eigen" and rep["notes"] == [
         "--crop eigen is a KITTI crop, and this model has the nyu card: is that the crop you meant?"]
     assert json.loads(runner.invoke(app, args + ["--crop", "nyu"]).stdout)["notes"] == []
+
+
+def test_the_crop_note_is_for_a_crop_given_not_the_formats_default(kitti_xxs_onnx, tmp_path):
+    # nyu-mat's default crop is Eigen's NYU crop: no note for a KITTI-card model unless --crop says so.
+    mat = _nyu_mat(tmp_path / "nyu_depth_v2_labeled.mat")
+    args = ["eval", "--data", str(mat), "--format", "nyu-mat", "--model", str(kitti_xxs_onnx), "--threads", "1",
+            "--json", "--limit", "1"]
+    rep = json.loads(runner.invoke(app, args).stdout)
+    assert rep["protocol"]["crop"] == "nyu" and not any("crop" in n for n in rep["notes"])
+    rep = json.loads(runner.invoke(app, args + ["--crop", "nyu"]).stdout)
+    assert "--crop nyu is an NYU crop, and this model has the kitti card: is that the crop you meant?" in rep["notes"]

@@ -226,7 +226,7 @@ def test_the_closing_line_of_a_run_where_every_input_failed_says_why(tmp_path):
     unread = batch.ItemResult("a.png", False, error="cannot read a.png")
     unwritten = batch.ItemResult("b.png", False, error="cannot write b.npy", size_hw=(48, 64))
     assert outcome(unread, unread).failure() == "none of the 2 inputs could be read"
-    assert outcome(unread, unwritten).failure() == "none of the 2 inputs was written (see the lines above)"
+    assert outcome(unread, unwritten).failure() == "none of the 2 inputs was written completely (see the lines above)"
     assert outcome(unwritten, unwritten, unwritten).failure() == \
-        "none of the 3 inputs was written (see the lines above)"
+        "none of the 3 inputs was written completely (see the lines above)"
     assert outcome(unwritten).failure() == "cannot write b.npy"

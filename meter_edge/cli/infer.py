@@ -28,8 +28,9 @@ needs --input-size, --normalize and --unit; a file with a card refuses them (and
 unless they say what its card says. --depth-cap overrides either.
 
 Exit codes: 0 all written; 1 some inputs failed (unreadable, or their outputs could not be
-written, e.g. a full disk: reported, skipped; the others written); 2 nothing written (bad
-arguments, model or output folder, or every input failed).
+written, e.g. a full disk: reported, skipped; the others written); 2 no input written
+completely (bad arguments, model or output folder, or every input failed; files a failed input
+did write are kept and listed in --json).
 
 Examples:
 

@@ -467,7 +467,7 @@ class InferReport:
         return sum(it.files for it in self.items)
 
     def exit_code(self) -> int:
-        """0 all written, 1 some inputs failed (the others written), 2 none written."""
+        """0 all written, 1 some inputs failed (the others written), 2 none written completely."""
         if self.failed_count == 0:
             return 0
         return 1 if self.ok_count else 2

@@ -8,11 +8,12 @@ progress bars it is handed and prints the outcome; a Python user gets the same b
   only input, and is a failed item among others), the camera after it (its frames are fresh),
   and all of them are closed whatever happens;
 - a new output folder that received nothing is removed again;
-- the exit code: 0 all written, 1 some inputs failed, 2 none written, 130 interrupted (Ctrl-C or
+- the exit code: 0 all written, 1 some inputs failed, 2 none written completely, 130 interrupted (Ctrl-C or
   SIGTERM; not for a camera, which is how a camera run ends).
 
 Torch-free, Python 3.8.
 """
+import re
 import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -22,6 +23,7 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tupl
 from ..cards import DEFAULT_DATASET
 from ..errors import UsageError
 from . import batch
+from .preprocess import GRAYSCALE_WARNING
 
 Notify = Callable[[str], None]
 # bar(total or None, what, hide) -> a context manager whose value has advance(): the caller's
@@ -100,7 +102,7 @@ class InferOutcome:
                 return items[0].error
             if all(it.size_hw is None for it in items):  # none was read (an input read has its size)
                 return "none of the %d inputs could be read" % len(items)
-            return "none of the %d inputs was written (see the lines above)" % len(items)
+            return "none of the %d inputs was written completely (see the lines above)" % len(items)
         return None
 
 
@@ -263,7 +265,7 @@ def _run(estimator: Any, plan: batch.InputPlan, sources: List[Any], out_dir: Pat
         say("note: %s" % note)
     with warnings.catch_warnings():
         # The runtime reports grayscale/alpha/16-bit inputs in each item's notes, said below.
-        warnings.filterwarnings("ignore", message="grayscale input")
+        warnings.filterwarnings("ignore", message=re.escape(GRAYSCALE_WARNING))
         if plan.images:
             with bar(len(plan.images), "images", len(plan.images) < 2) as shown:
                 def progress(item: Any) -> None:
