@@ -52,7 +52,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from ._version import __version__
-from .atomic import atomic_path, check_output_file
+from .atomic import atomic_path, check_output_file, output_error
 from .augment import NO_AUGMENT, AugmentConfig, augment, make_rng
 from .cards import (DATASETS, ModelCard, card_for_weights, checkpoint_card_path, get_dataset, official_card,
                     weights_have_card)
@@ -287,18 +287,16 @@ def save_atomic(obj: Any, path: Union[str, Path]) -> None:
 
 def _torch_save(obj: Any, tmp: Path, path: Union[str, Path]) -> None:
     """torch.save ``obj`` into the temporary file ``tmp`` of ``path`` (see :func:`save_atomic`)."""
-    import errno
-
     try:
         with open(str(tmp), "wb") as f:
             torch.save(obj, f)
-    except (RuntimeError, OSError) as exc:
+    except OSError as exc:
+        raise output_error(path, exc) from None
+    except RuntimeError as exc:  # torch's zip writer on a full disk: "... unexpected pos N vs M"
         lines = str(exc).strip().splitlines()
-        why = (exc.strerror if isinstance(exc, OSError) else None) or (lines[0] if lines else type(exc).__name__)
-        full = ("unexpected pos" in str(exc) if isinstance(exc, RuntimeError) else
-                exc.errno in (None, errno.ENOSPC, errno.EFBIG, errno.EDQUOT))
         raise OutputError("cannot write %s (%s): %sfree space or choose another output folder"
-                          % (path, why, "is the disk full? " if full else "")) from None
+                          % (path, lines[0] if lines else type(exc).__name__,
+                             "is the disk full? " if "unexpected pos" in str(exc) else "")) from None
 
 
 def load_resume_state(path: Union[str, Path], variant: str) -> Dict[str, Any]:
