@@ -218,6 +218,24 @@ def test_a_frame_file_that_cannot_be_written_fails_its_video_and_the_run_goes_on
         ".npy", "_color.png", "_depth.png")][:-2]
 
 
+def test_a_video_whose_first_frame_file_fails_leaves_no_empty_frames_folder(nyu_xxs_onnx, tmp_path, monkeypatch):
+    from meter_edge.errors import OutputError
+
+    video = _small_video(tmp_path / "clip.avi")
+
+    def full(path, data):
+        raise OutputError("cannot write %s (No space left on device): is the disk full?" % path)
+
+    monkeypatch.setattr(batch, "write_npy", full)
+    (tmp_path / "out").mkdir()
+    req = job.InferRequest(inputs=[str(video)], model=nyu_xxs_onnx, output_dir=tmp_path / "out", threads=1,
+                           options=batch.OutputOptions(frames=True))
+    out = job.run_infer(req)
+    item = out.report.items[0]
+    assert out.exit_code == 2 and not item.ok and item.files == 0 and item.outputs == {}
+    assert list((tmp_path / "out").iterdir()) == []                   # no clip_frames/ left, empty
+
+
 def test_the_closing_line_of_a_run_where_every_input_failed_says_why(tmp_path):
     def outcome(*items):
         report = batch.InferReport(str(tmp_path), items=list(items))

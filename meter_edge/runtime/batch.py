@@ -577,6 +577,11 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
     ranges = []  # type: List[Tuple[float, float]]
     frame_files = [0]
 
+    def drop_empty_frames_dir() -> None:
+        """A per-frame folder this run made and wrote nothing into goes again."""
+        if made_frames_dir and plan["frames_dir"].is_dir() and not any(plan["frames_dir"].iterdir()):
+            plan["frames_dir"].rmdir()
+
     def sink(i: int, image: np.ndarray, depth: np.ndarray, timings: Dict[str, float]) -> None:
         t0 = time.perf_counter()
         color = colorize_for(depth, estimator.card, opts.range_mode)
@@ -603,6 +608,7 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
     except OutputError as exc:  # a per-frame file could not be written (a full disk): this item fails
         for w in writers.values():
             w.abort()
+        drop_empty_frames_dir()
         report.items.append(ItemResult(source.name, False, {"frames_dir": str(plan["frames_dir"])}
                                        if frame_files[0] else {}, error=str(exc), size_hw=tuple(source.size_hw),
                                        files=frame_files[0]))
@@ -614,8 +620,7 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
     if stream.interrupted and stream.frames == 0:  # Ctrl-C before its first frame: not started
         for w in writers.values():
             w.abort()
-        if made_frames_dir and not any(plan["frames_dir"].iterdir()):
-            plan["frames_dir"].rmdir()
+        drop_empty_frames_dir()
         _merge_stream(report.stream, stream)
         return report
     outputs = {}  # type: Dict[str, str]
