@@ -17,7 +17,7 @@ try:  # cv2 is a hard dependency of the runtime; imported here so errors name it
 except ImportError:  # pragma: no cover - exercised only on broken installs
     cv2 = None
 
-# The warning a grayscale input gets (both entry points); infer filters it by its "grayscale input" start.
+# The warning a grayscale input gets (both entry points); infer filters exactly this text (job._run).
 GRAYSCALE_WARNING = "grayscale input: replicating it to 3 channels; METER was trained on colour images"
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
