@@ -23,6 +23,20 @@ def _start(args, env=None):
                             stderr=subprocess.PIPE, text=True, env=dict(os.environ, **(env or {})))
 
 
+def _holds_file_over(folder, size):
+    """True when ``folder`` holds a file larger than ``size`` bytes. Files may vanish between
+    the listing and the stat (the writers' probe and temporary files): those are skipped."""
+    if not folder.is_dir():
+        return False
+    for p in folder.iterdir():
+        try:
+            if p.stat().st_size > size:
+                return True
+        except FileNotFoundError:
+            pass
+    return False
+
+
 def _wait_for(predicate, proc, timeout=60.0):
     t0 = time.monotonic()
     while not predicate():
@@ -57,7 +71,7 @@ def test_sigterm_during_a_download_leaves_nothing_in_the_cache(tmp_path):
     try:
         proc = _start(["weights", "fetch", "nyu-xxs"], env={"METER_EDGE_HOME": str(home), "METER_EDGE_WEIGHTS_URL": url})
         weights = home / "weights"
-        _wait_for(lambda: weights.is_dir() and any(p.stat().st_size > 0 for p in weights.iterdir()), proc)
+        _wait_for(lambda: _holds_file_over(weights, 0), proc)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=30)
     finally:
@@ -79,7 +93,7 @@ def test_sigterm_during_a_video_keeps_what_was_written(nyu_xxs_onnx, tmp_path):
     w.release()
     out = tmp_path / "out"
     proc = _start(["infer", str(video), "--model", str(nyu_xxs_onnx), "-o", str(out), "--threads", "1"])
-    _wait_for(lambda: out.is_dir() and any(p.stat().st_size > 20000 for p in out.iterdir()), proc)
+    _wait_for(lambda: _holds_file_over(out, 20000), proc)
     proc.send_signal(signal.SIGTERM)
     stdout, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
