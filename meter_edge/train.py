@@ -38,6 +38,7 @@ CUDA) with a DistributedSampler; ``batch_size`` is the global batch, split evenl
 processes; rank 0 validates, saves and logs.
 """
 import contextlib
+import hashlib
 import json
 import math
 import os
@@ -459,6 +460,7 @@ class _RunContext:
     val_data: DepthDataset
     val_crop: str
     notes: List[str] = field(default_factory=list)
+    pairs: Optional[Dict[str, Any]] = None  # pairs_record of the training data
 
 
 def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
@@ -493,6 +495,7 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     log_file = _check_log(cfg, output, resume_file)  # a resume's default: the run's log
     card, notes = _card_for(cfg, variant, fmt.reader.dataset, state, run)  # before the data: a refusal costs nothing
     data = open_dataset(cfg.data, fmt.name, **cfg.dataset_options)
+    _check_same_pairs(cfg, data, run)
     train_idx, val_data = _split_data(cfg, data, fmt.name, card, notes)
     procs = _start_processes(cfg)
     progress = None  # type: Optional[_Progress]
@@ -503,7 +506,7 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
             fit.net = _distribute(fit.model, procs)
         feed = _make_loader(cfg, data, train_idx, card, procs)
         ctx = _RunContext(cfg, variant, card, output, resume_file, log_file, procs, val_data,
-                          _validation_crop(cfg, val_data), notes)
+                          _validation_crop(cfg, val_data), notes, pairs_record(data))
         if procs.is_main:
             progress.log, progress.log_new, progress.log_backup = _open_log(log_file, cfg.resume)
             _log(progress.log, _start_record(ctx, len(train_idx), progress.start_epoch, fit.loss_weights))
@@ -663,12 +666,40 @@ def _split_data(cfg: TrainConfig, data: DepthDataset, fmt_name: str, card: Model
             notes.append("%s has a single pair: it validates on that training pair (pass --val-data for a separate "
                          "validation set)" % cfg.data)
     if cfg.batch_size > len(train_idx):
+        if cfg.resume:  # a resume keeps its batch size (a run from before the pairs were stored)
+            raise UsageError("batch size %d of the run being resumed is larger than the %d training pairs in %s: "
+                             "resume on the run's data, or start a new run with another --output"
+                             % (cfg.batch_size, len(train_idx), cfg.data))
         raise UsageError("batch size %d is larger than the %d training pairs in %s: pass --batch-size %d or less"
                          % (cfg.batch_size, len(train_idx), cfg.data, len(train_idx)))
     # Read one pair of each set now, so a malformed file, or depth in another scale, fails before any training.
     _check_valid_depth(data, train_idx[0], card)
     _check_valid_depth(val_data, 0, card)
     return train_idx, val_data
+
+
+def pairs_record(data: DepthDataset) -> Dict[str, Any]:
+    """Which pairs a run trains on, independent of where the data lies: their number and a hash
+    of their sorted names (the resume file's run "pairs")."""
+    names = "\n".join(sorted(data.names)).encode("utf-8")
+    return {"count": len(data), "names_sha256": hashlib.sha256(names).hexdigest()}
+
+
+def _check_same_pairs(cfg: TrainConfig, data: DepthDataset, run: Optional[Dict[str, Any]]) -> None:
+    """Refuse a resume on other pairs than the run's: the held-out split would be drawn again from
+    other data, and the stored best RMSE would no longer be comparable. The data may move (the
+    names are relative); a single pair is named after its folder, so only its count is compared."""
+    stored = run.get("pairs") if run else None
+    if not stored:  # a new run, or a resume file from before the pairs were stored
+        return
+    now = pairs_record(data)
+    where = " (%s)" % run["data"] if run.get("data") else ""
+    if now["count"] != stored["count"]:
+        raise UsageError("--data %s holds %d pairs, the run being resumed trained on %d%s: resume on that data, or "
+                         "start a new run with another --output" % (cfg.data, now["count"], stored["count"], where))
+    if now["count"] > 1 and now["names_sha256"] != stored["names_sha256"]:
+        raise UsageError("--data %s holds other pairs than the run being resumed (%d pairs, other names)%s: resume "
+                         "on that data, or start a new run with another --output" % (cfg.data, now["count"], where))
 
 
 def _check_valid_depth(data: DepthDataset, index: int, card: ModelCard) -> None:
@@ -914,12 +945,15 @@ def _save_epoch(ctx: _RunContext, fit: _Fit, progress: _Progress, epoch: int, im
         _torch_save({"kind": RESUME_KIND, "variant": ctx.variant, "dataset": ctx.card.dataset, "epoch": epoch,
                      "model": state, "optimizer": fit.optimizer.state_dict(), "scheduler": fit.scheduler.state_dict(),
                      "best_metric": progress.best_metric, "best_epoch": progress.best_epoch,
-                     "input_size": list(ctx.card.input_size), "run": run_record(ctx.cfg, ctx.card, fit.loss_weights),
+                     "input_size": list(ctx.card.input_size), "run": run_record(ctx.cfg, ctx.card, fit.loss_weights, ctx.pairs),
                      "meter_edge_version": __version__}, resume_tmp, ctx.resume_file)
 
 
-def run_record(cfg: TrainConfig, card: ModelCard, loss_weights: LossWeights) -> Dict[str, Any]:
-    """What defines the run of a resolved ``cfg``, in plain types (the resume file's "run")."""
+def run_record(cfg: TrainConfig, card: ModelCard, loss_weights: LossWeights,
+               pairs: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+    """What defines the run of a resolved ``cfg``, in plain types (the resume file's "run");
+    ``pairs``: the training data's :func:`pairs_record` (a resume must train on the same pairs;
+    "data", where they were, is only quoted in the message when they are not)."""
     rec = {name: _plain(name, getattr(cfg, name)) for name in RUN_FIELDS}
     rec.update(dataset=card.dataset, input_size=list(card.input_size),
                loss_weights=_plain("loss_weights", loss_weights),
@@ -932,6 +966,8 @@ def run_record(cfg: TrainConfig, card: ModelCard, loss_weights: LossWeights) -> 
     rec.update(val_data=_resolved(cfg.val_data),
                val_format=get_format(cfg.val_format or cfg.format).name if cfg.val_data is not None else None,
                log=_resolved(cfg.log))
+    if pairs is not None:
+        rec.update(pairs=dict(pairs), data=_resolved(cfg.data))
     return rec
 
 

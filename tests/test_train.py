@@ -954,3 +954,49 @@ def test_config_numbers_of_a_library_caller_are_checked_once(tmp_path):
         train(TrainConfig(str(tmp_path), "folder", "xxs", str(tmp_path / "o.pt"), epochs="ten"))
     with pytest.raises(UsageError, match=r"^--lr 'fast' is not a number$"):
         train(TrainConfig(str(tmp_path), "folder", "xxs", str(tmp_path / "o.pt"), lr="fast"))
+
+
+def _redwood_copy(dst, frames):
+    for sub, ext in (("rgb", ".jpg"), ("depth", ".png")):
+        (dst / sub).mkdir(parents=True)
+        for f in frames:
+            os.symlink(str(REDWOOD / sub / (f + ext)), str(dst / sub / (f + ext)))
+    return dst
+
+
+def test_resume_refuses_other_pairs_but_not_moved_data(tmp_path):
+    # The held-out split is drawn from the pairs and the stored best RMSE was measured on it: a
+    # resume on a folder with other pairs is refused; the same pairs elsewhere are not.
+    first = train(_cfg(tmp_path / "p.pt", epochs=1, val_fraction=0.2, batch_size=4))
+    run = load_resume_state(first.resume_path, "test")["run"]
+    assert run["pairs"]["count"] == 5 and run["data"] == str(REDWOOD.resolve())
+    before = first.resume_path.read_bytes()
+    fewer = _redwood_copy(tmp_path / "fewer", ["00000", "00001", "00002", "00003"])
+    other = _redwood_copy(tmp_path / "other", ["00000", "00001", "00002", "00003"])
+    os.symlink(str(REDWOOD / "rgb" / "00004.jpg"), str(other / "rgb" / "00009.jpg"))
+    os.symlink(str(REDWOOD / "depth" / "00004.png"), str(other / "depth" / "00009.png"))
+    for data, msg in ((fewer, "--data %s holds 4 pairs, the run being resumed trained on 5 (%s): resume on that "
+                              "data, or start a new run with another --output" % (fewer, REDWOOD.resolve())),
+                      (other, "--data %s holds other pairs than the run being resumed (5 pairs, other names) (%s)"
+                              % (other, REDWOOD.resolve()))):
+        with pytest.raises(UsageError, match=re.escape(msg)):
+            train(_cfg(tmp_path / "p.pt", data=str(data), epochs=2, val_fraction=None, batch_size=None,
+                       resume=True))
+    assert first.resume_path.read_bytes() == before
+    moved = _redwood_copy(tmp_path / "moved", ["00000", "00001", "00002", "00003", "00004"])
+    r = train(_cfg(tmp_path / "p.pt", data=str(moved), epochs=2, val_fraction=None, batch_size=None, resume=True))
+    assert [h["epoch"] for h in r.history] == [2] and r.history[0]["samples"] == 4
+
+
+def test_resume_without_stored_pairs_on_too_few_pairs_names_the_resume(tmp_path):
+    # A resume file from before the pairs were stored keeps its batch size: on a folder with fewer
+    # pairs the message says to resume on the run's data, not to pass a --batch-size it would refuse.
+    first = train(_cfg(tmp_path / "q.pt", epochs=1, val_fraction=None, batch_size=4))
+    state = torch.load(str(first.resume_path), map_location="cpu", weights_only=True)
+    del state["run"]["pairs"], state["run"]["data"]
+    torch.save(state, str(first.resume_path))
+    few = _redwood_copy(tmp_path / "few", ["00000", "00001", "00002"])
+    msg = ("batch size 4 of the run being resumed is larger than the 2 training pairs in %s: resume on the run's "
+           "data, or start a new run with another --output" % few)
+    with pytest.raises(UsageError, match="^" + re.escape(msg) + "$"):
+        train(_cfg(tmp_path / "q.pt", data=str(few), epochs=2, val_fraction=None, batch_size=None, resume=True))
