@@ -30,9 +30,9 @@ def model_info(variant: str, dataset: str = "nyu", input_size: Optional[Union[st
         "output_unit": d.output_unit,
         "params": count_trainable_params(model),
         "paper_table_params_m": PAPER_PARAMS_M.get(v.name),
-        "macs_paper_g": round(report.macs_paper / 1e9, 4),
-        "macs_g": round(report.macs / 1e9, 4),
-        "macs_conv_linear_g": round(sum(r.macs for r in report.layers if r.kind != "AttentionMatmul") / 1e9, 4),
+        "macs_paper_g": round(report.macs_paper / 1e9, 6),
+        "macs_g": round(report.macs / 1e9, 6),
+        "macs_conv_linear_g": round(sum(r.macs for r in report.layers if r.kind != "AttentionMatmul") / 1e9, 6),
         "paper_table_macs_g": paper_macs,
     }
     if layers:

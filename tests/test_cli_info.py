@@ -26,7 +26,14 @@ def test_info_kitti_and_layers():
     r = runner.invoke(app, ["info", "--variant", "s", "--dataset", "kitti", "--layers", "--json"])
     d = json.loads(r.stdout)
     assert d["output_size"] == [48, 160] and d["macs_paper_g"] == pytest.approx(2.432, rel=2e-3)
-    assert sum(row["macs_paper"] for row in d["layers"]) / 1e9 == pytest.approx(d["macs_paper_g"], abs=1e-4)
+    assert sum(row["macs_paper"] for row in d["layers"]) / 1e9 == pytest.approx(d["macs_paper_g"], abs=1e-6)
+
+
+def test_info_prints_the_exact_count_rounded_once():
+    # 1,444,508,664 MACs: rounding to 4 digits first (1.4445) and then printing %.3f gave 1.444
+    r = runner.invoke(app, ["info", "--variant", "xs", "--dataset", "kitti"])
+    assert r.exit_code == 0, r.output
+    assert "MACs (paper)     1.445 G   (paper's table: 1.444 G)" in r.stdout
 
 
 def _run(*args):
