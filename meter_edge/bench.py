@@ -47,7 +47,7 @@ from .atomic import check_output_file, write_text_atomic
 from .cards import DEFAULT_DATASET, official_name
 from .errors import BackendUnavailableError, BudgetExceededError, InputError, MeterEdgeError, UsageError
 from .runtime.backends import CPU_EP, CUDA_EP, TRT_EP
-from .runtime.models import cached_export_path
+from .runtime.models import cached_export_path, find_cached_model
 from .targets import (JETSON_MODEL_ENV, Profile, available_cores, detect_jetson, jetson_model_env_ignored,
                       jetson_model_unknown, load_profile)
 
@@ -674,9 +674,12 @@ def export_for_bench(variant: str, dataset: str, *, weights: Optional[str] = Non
     """The ONNX file for ``variant``/``dataset`` in :func:`models_dir`, exported once (needs torch).
 
     weights: a path or official name; "random" or None-with-no-cached-checkpoint = random init.
-    The file is :func:`runtime.models.cached_export_path` (the cache `infer --variant` uses too),
-    whose name ends in the exporter's fingerprint: a file exported by other exporter code or
-    another meter-edge version is never reused.
+    An export of the official checkpoint that `infer --variant` would take
+    (:func:`runtime.models.find_cached_model`: the cache, then ./export/) is used as it is, even
+    where the checkpoint itself is not cached (a board that was given only the .onnx). Otherwise
+    the file is :func:`runtime.models.cached_export_path`, whose name ends in the exporter's
+    fingerprint: a file exported by other exporter code or another meter-edge version is never
+    reused.
     Returns (path, weights label). Raises BackendUnavailableError when torch is missing (export
     on a host and pass --model on the device). ``notify`` gets a line for random init chosen
     for want of the cached checkpoint, and before an export.
@@ -688,6 +691,11 @@ def export_for_bench(variant: str, dataset: str, *, weights: Optional[str] = Non
     v = get_variant(variant).name
     ds = get_dataset(dataset).name
     size = parse_input_size(input_size) if input_size is not None else get_dataset(ds).input_size
+    if (v != "test" and weights in (None, official_name(ds, v))
+            and tuple(size) == tuple(get_dataset(ds).input_size)):
+        found = find_cached_model(v, ds)  # the export `infer --variant` would take, checkpoint cached or not
+        if found is not None:
+            return found, official_name(ds, v)
     official_cached = v != "test" and _official_cached(official_name(ds, v))
     random_init = weights == "random" or (weights is None and not official_cached)
     if random_init:

@@ -79,3 +79,28 @@ def test_infer_and_bench_share_one_cached_export(nyu_xxs_onnx, runtime_home, mon
     assert nyu_xxs_onnx == expected and expected.name.startswith("meter_xxs_nyu_192x256_fp32_nyu-xxs_x")
     path, label = bench.export_for_bench("xxs", "nyu")
     assert (path, label) == (expected, "nyu-xxs")
+
+
+def test_bench_takes_the_export_infer_takes_without_the_checkpoint(nyu_xxs_onnx, tmp_path, monkeypatch):
+    # A board given only the .onnx (no checkpoint, no torch): `infer --variant xxs` uses
+    # ./export/'s official export, and `bench --variant xxs` must benchmark that same file
+    # instead of falling back to random init and then asking for torch.
+    import meter_edge.bench as bench
+
+    home = tmp_path / "home"
+    home.mkdir()
+    monkeypatch.setenv("METER_EDGE_HOME", str(home))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(models, "torch_available", lambda: False)
+    target = tmp_path / "export" / official_card("xxs", "nyu").export_filename
+    target.parent.mkdir()
+    shutil.copy(str(nyu_xxs_onnx), str(target))
+    notes = []
+    path, label = bench.export_for_bench("xxs", "nyu", notify=notes.append)
+    assert (path, label, notes) == (target, "nyu-xxs", [])
+    assert models.ensure_model("xxs", "nyu") == target
+    # Another size or explicit other weights are not that file.
+    with pytest.raises(BackendUnavailableError):
+        import importlib.util
+        monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "torch" else object())
+        bench.export_for_bench("xxs", "nyu", input_size=(128, 128))
