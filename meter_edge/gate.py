@@ -694,7 +694,10 @@ def check_model(model_path: Union[str, Path], *, weights: Optional[Union[str, Pa
         result.notes.append("PyTorch comparison skipped: %s; compare on the host with --load-io" % exc)
     else:
         ref = _torch_reference(card, _reference_weights(card, weights, path), path, weights)
-    cases = make_gate_inputs(card, seeds=seeds, images=images, batch=1, notes=result.notes)
+    # a dynamic-batch graph is gated at batch 2, as export gates it (a batch-1 check would not
+    # see a reshape that folds the batch into another axis)
+    batch = 2 if not isinstance(runner.input_shape[0], int) else 1
+    cases = make_gate_inputs(card, seeds=seeds, images=images, batch=batch, notes=result.notes)
     here = [runner.infer({runner.input_name: x})[runner.output_names[0]] for _, x, _ in cases]
     if save_io_path is not None:
         result.saved_io = save_io(save_io_path, cases, here, card, runner.providers, overwrite=overwrite)

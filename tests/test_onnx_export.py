@@ -14,7 +14,7 @@ import pytest
 from meter_edge.cards import ModelCard
 from meter_edge.errors import (CheckpointError, InputSizeError, OutputError, ProfileError, UsageError,
                                WeightsNotFoundError)
-from meter_edge.gate import GateFailedError
+from meter_edge.gate import GateFailedError, check_model
 from meter_edge.onnx_export import DEFAULT_OPSET, MIN_OPSET, export_onnx, sidecar_path
 from meter_edge.runtime.backends import OnnxRuntimeRunner, read_card
 
@@ -139,6 +139,8 @@ def test_dynamic_batch_graph_runs_batches_and_gates_at_batch_2(tmp_path, optimiz
     for n in (1, 3):
         y = runner.infer({"image": np.zeros((n, 3, 64, 124), np.float32)})["depth"]
         assert y.shape == (n, 1, 16, 32)
+    again = check_model(r.path, images=[NYU_IMAGE])            # `check` gates it at batch 2 too
+    assert again.passed and [o.shape for o in again.reports[0].outputs] == [(2, 1, 16, 32)] * 3
 
 
 def test_baked_normalization_takes_unit_rgb_and_matches_the_runtime(tmp_path):
