@@ -210,6 +210,16 @@ def test_video_gives_an_output_video_and_frames(nyu_xxs_onnx, tmp_path):
     r = infer(video, "--model", nyu_xxs_onnx, "-o", tmp_path / "o2", "--max-frames", "2")
     assert r.exit_code == 0 and count_frames(tmp_path / "o2" / "clip_color.avi")[0] == 2
     assert "wrote 1 of 1 inputs, 2 frames" in r.stdout
+    assert d["items"][0].get("notes", []) == []        # 4:3 into the 4:3 model
+
+
+def test_a_wide_video_gets_the_squeezed_note(nyu_xxs_onnx, tmp_path):
+    video = make_video(tmp_path / "wide.avi", n=2, size=(320, 96))
+    r = infer(video, "--model", nyu_xxs_onnx, "-o", tmp_path / "out", "--json")
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["items"][0]["notes"] == [
+        "a 96x320 input (HxW, aspect 3.33) is resized to the model's 192x256 (aspect 1.33), squeezed 2.5x: its "
+        "depth is less reliable; crop it to the model's aspect, or export at an --input-size of this camera's aspect"]
 
 
 def test_default_output_folder_is_new_and_printed(nyu_xxs_onnx, tmp_path):

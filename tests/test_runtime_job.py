@@ -119,6 +119,22 @@ def test_a_tiny_image_gets_a_note_that_its_depth_is_unreliable(nyu_xxs_onnx, tmp
     assert full.notes == []
 
 
+def test_a_far_other_aspect_ratio_gets_a_note_that_it_is_squeezed(nyu_xxs_onnx, tmp_path):
+    import cv2
+
+    wide = tmp_path / "wide.png"   # a KITTI-shaped crop of the NYU frame: 3.3:1 into the 4:3 model
+    cv2.imwrite(str(wide), cv2.imread(str(IMG))[150:340])
+    near = tmp_path / "near.png"   # 640x400 (1.6:1) is within 1.5x of 4:3: no note
+    cv2.imwrite(str(near), cv2.imread(str(IMG))[40:440])
+    out = job.run_infer(job.InferRequest(inputs=[str(wide), str(near)], model=nyu_xxs_onnx,
+                                         output_dir=tmp_path / "out"))
+    squeezed, fine = out.report.items
+    assert squeezed.ok and squeezed.notes == [
+        "a 190x640 input (HxW, aspect 3.37) is resized to the model's 192x256 (aspect 1.33), squeezed 2.5x: its "
+        "depth is less reliable; crop it to the model's aspect, or export at an --input-size of this camera's aspect"]
+    assert fine.notes == []
+
+
 def test_ctrl_c_during_the_images_starts_no_video_after_them(nyu_xxs_onnx, tmp_path):
     import signal
     import threading

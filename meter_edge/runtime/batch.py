@@ -398,19 +398,38 @@ class ItemResult:
 # An input with a side under this fraction of the network's is upsampled so much that the depth
 # says little (a 1x1 image still gets a confident-looking map).
 SMALL_INPUT_FRACTION = 0.25
+# Aspect ratios (W/H) further apart than this factor: the frame is squeezed that much to fit.
+ASPECT_NOTE_FACTOR = 1.5
+
+
+def aspect_note(size_hw: Sequence[int], input_size: Sequence[int]) -> Optional[str]:
+    """The note for an input whose aspect ratio differs from the model's input (H, W) by more
+    than :data:`ASPECT_NOTE_FACTOR`: it is resized to that input regardless, so its scene is
+    squeezed, which the network never saw in training. None otherwise."""
+    h, w = int(size_hw[0]), int(size_hw[1])
+    ih, iw = int(input_size[0]), int(input_size[1])
+    ratio = (float(w) / h) / (float(iw) / ih)
+    if max(ratio, 1.0 / ratio) <= ASPECT_NOTE_FACTOR:
+        return None
+    return ("a %dx%d input (HxW, aspect %.2f) is resized to the model's %dx%d (aspect %.2f), squeezed %.1fx: its depth "
+            "is less reliable; crop it to the model's aspect, or export at an --input-size of this camera's aspect"
+            % (h, w, float(w) / h, ih, iw, float(iw) / ih, max(ratio, 1.0 / ratio)))
 
 
 def _image_notes(image: np.ndarray, read_notes: Sequence[str] = (), input_size: Optional[Sequence[int]] = None
                  ) -> List[str]:
     """What was done to an input: ``read_notes`` from :func:`read_image` (a float image
     stretched), then channels and bit depth, and whether it is far smaller than the network's
-    ``input_size`` (H, W)."""
+    ``input_size`` (H, W) or of a far other aspect ratio (:func:`aspect_note`)."""
     notes = list(read_notes)
     if input_size is not None:
         h, w = image.shape[:2]
         if h < SMALL_INPUT_FRACTION * input_size[0] or w < SMALL_INPUT_FRACTION * input_size[1]:
             notes.append("a %dx%d input (HxW) is upsampled to the model's %dx%d: its depth is unreliable"
                          % (h, w, input_size[0], input_size[1]))
+        squeezed = aspect_note((h, w), input_size)
+        if squeezed:
+            notes.append(squeezed)
     if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1):
         notes.append("grayscale input replicated to 3 channels (METER was trained on colour images)")
     elif image.ndim == 3 and image.shape[2] == 4:
@@ -657,6 +676,9 @@ def run_video(estimator: Any, source: VideoSource, stem: str, out_dir: Path, opt
                                            opts.fx, opts.fy, opts.cx, opts.cy)
         item.intrinsics = cam.as_dict()
         item.notes.extend(cam_notes)
+    squeezed = aspect_note(source.size_hw, estimator.card.input_size)
+    if squeezed:
+        item.notes.append(squeezed)
     if source.cut_short:
         item.notes.append("the video ended after %d of the %d frames its header counts: it is probably truncated "
                           "(re-copy it for the rest)" % (source.frames_read, source.frame_count))
