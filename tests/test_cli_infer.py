@@ -258,8 +258,13 @@ def test_cardless_onnx_needs_explicit_description(nyu_xxs_onnx, tmp_path):
     bare = cardless_copy(nyu_xxs_onnx, tmp_path / "plain.onnx")
     r = cli(IMG1, "--model", bare, "-o", tmp_path / "a")
     line = one_error_line(r.stderr)
-    assert r.returncode == 2 and "no meter-edge model card" in line and "--normalize" in line and "--unit" in line
+    assert r.returncode == 2 and line.endswith(
+        "has no meter-edge model card: re-export it with `meter-edge export`, pass --dataset nyu|kitti for a model "
+        "fed and read as that dataset's official ones, or describe it with --normalize standardize|unit|imagenet, "
+        "--unit m|dm|cm|mm")
     assert not (tmp_path / "a").exists()  # nothing created for a failed run
+    r = infer(IMG1, "--model", bare, "-o", tmp_path / "d", "--dataset", "nyu")
+    assert r.exit_code == 0, r.output
     r = infer(IMG1, "--model", bare, "-o", tmp_path / "b", "--input-size", "192x256", "--normalize", "standardize",
               "--unit", "cm", "--depth-cap", "10")
     assert r.exit_code == 0, r.output

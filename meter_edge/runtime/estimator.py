@@ -205,8 +205,10 @@ def card_from_options(runner_or_path: Any, *, input_size: Optional[Sequence[int]
                                         ("--unit " + "|".join(UNITS),
                                          output_unit)) if value is None]
     if missing:
-        raise ModelCardError("the model has no meter-edge model card: re-export it with `meter-edge export`, "
-                             "or describe it with %s" % ", ".join(missing))
+        like = "" if base else (", pass --dataset %s for a model fed and read as that dataset's official ones,"
+                                % "|".join(DATASETS))
+        raise ModelCardError("the model has no meter-edge model card: re-export it with `meter-edge export`%s "
+                             "or describe it with %s" % (like, ", ".join(missing)))
     # Without --dataset, the depth range of the official dataset fed and read the same way
     # (standardize + cm is NYU's 10 m, unit + dm KITTI's 80 m), else the widest of their caps.
     like = base or next((d for d in DATASETS.values()
