@@ -285,6 +285,9 @@ def evaluate_model(data: Union[str, Path], format: str, *, model: Optional[Union
         if threads is not None:
             raise UsageError("--threads is for --model (ONNX Runtime); --weights runs PyTorch: drop --threads "
                              "(or set OMP_NUM_THREADS)")
+        from .deps import require
+
+        require("torch", "eval --weights (PyTorch; an exported file is evaluated torch-free with --model FILE.onnx)")
         device = check_device(device or "cpu")
         if device.startswith("cuda"):
             import torch

@@ -95,6 +95,18 @@ def test_eval_with_an_onnx_model_never_imports_torch(nyu_onnx):
     assert "RMSE (m)" in r.stdout
 
 
+def test_eval_weights_without_torch_says_to_use_an_exported_file():
+    # a device install (no torch): the one line says what --weights needs and what runs instead
+    code = ("import sys\nsys.modules['torch'] = None\nfrom meter_edge.cli import main\n"
+            "sys.argv = ['meter-edge', 'eval', '--data', %r, '--format', 'icl', '--weights', %r, '--limit', '1']\n"
+            "main()\n" % (str(ICL), str(NYU_XXS)))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(REPO))
+    assert r.returncode == 2 and r.stderr.splitlines() == [
+        "error: eval --weights (PyTorch; an exported file is evaluated torch-free with --model FILE.onnx) needs "
+        "torch, which is not installed: pip install torch==2.13.0 (the CPU build; see README), then pip install "
+        "'meter-edge[torch]'"], r.stderr
+
+
 def test_human_output_and_the_command_as_a_user_types_it():
     r = subprocess.run([sys.executable, "-m", "meter_edge", "eval", "--data", "../shared/data/rgbd/icl_livingroom1",
                         "--format", "icl", "--variant", "xxs",
