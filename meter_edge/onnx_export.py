@@ -209,9 +209,14 @@ class ExportResult:
                 "timings_s": dict(self.timings), "ops": dict(self.ops), "optimized": self.optimized}
 
 
-def default_output_path(card: ModelCard, folder: Union[str, Path] = "export") -> Path:
-    """``export/meter_<variant>_<dataset>_<H>x<W>_<precision>.onnx`` (relative to the cwd)."""
-    return Path(folder) / card.export_filename
+def default_output_path(card: ModelCard, folder: Union[str, Path] = "export", dynamic_batch: bool = False) -> Path:
+    """``export/meter_<variant>_<dataset>_<H>x<W>_<precision>[_<weights>][_dyn].onnx`` (relative to
+    the cwd): ``_dyn`` for a dynamic-batch graph, so that it never takes the name `infer`/`bench
+    --variant` look for (TensorRT builds static engines; a dynamic file there is refused)."""
+    name = card.export_filename
+    if dynamic_batch:
+        name = name[:-len(".onnx")] + "_dyn.onnx"
+    return Path(folder) / name
 
 
 def resolve_profile(profile: Any):
@@ -361,7 +366,7 @@ def export_onnx(variant: str, *, dataset: Optional[str] = None, weights: Any = N
                                normalization_in_graph=bool(bake_normalization), meter_edge_version=__version__)
     make_folder = None  # type: Optional[Path]
     if output is None:
-        out = default_output_path(card)
+        out = default_output_path(card, dynamic_batch=dynamic_batch)
         make_folder = _check_default_folder(out.parent)
     else:
         out = Path(output).expanduser()

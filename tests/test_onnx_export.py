@@ -180,6 +180,10 @@ def test_default_output_goes_under_export(tmp_path, monkeypatch):
     # Untrained weights never take the official export's name (which `infer --variant` looks for).
     assert r.path == Path("export") / "meter_test_nyu_64x64_fp32_random.onnx"
     assert (tmp_path / "export" / "meter_test_nyu_64x64_fp32_random.json").is_file()
+    # nor does a dynamic-batch graph (TensorRT's static engines refuse it)
+    d = export_onnx("test", random_init=True, input_size=(64, 64), gate=False, dynamic_batch=True)
+    assert d.path == Path("export") / "meter_test_nyu_64x64_fp32_random_dyn.onnx"
+    assert (tmp_path / "export" / "meter_test_nyu_64x64_fp32_random_dyn.json").is_file()
 
 
 def test_failed_gate_leaves_nothing(tmp_path):

@@ -54,7 +54,7 @@ def register(app: typer.Typer) -> None:
             DEFAULT_OPSET, MIN_OPSET, MAX_OPSET)),
         profile: Optional[str] = typer.Option(None, "--profile", "-p",
                                               help="Target profile name or TOML: caps the opset, allows fp16 or not."),
-        dynamic_batch: bool = typer.Option(False, "--dynamic-batch", help="Symbolic batch axis N."),
+        dynamic_batch: bool = typer.Option(False, "--dynamic-batch", help="Symbolic batch axis N (the default name ends _dyn.onnx)."),
         fp16: bool = typer.Option(False, "--fp16", help="FP16 weights/activations; input and output stay float32."),
         fp16_keep_fp32: Optional[str] = typer.Option(None, "--fp16-keep-fp32",
                                                      help="With --fp16: ops kept in FP32, a comma list of layernorm "
