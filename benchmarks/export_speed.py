@@ -13,8 +13,9 @@ which cancels load drifting across the run. Usage:
 
 Writes benchmarks/export_speed.json for the headline run (XXS, 192x256, 1 thread, the default
 100 rounds x 5 runs x 6 sessions); a run that differs from it is named by what differs
-(:func:`result_name`: ``export_speed_t2.json``, ``export_speed_192x636_r30x3x2.json``,
-``export_speed_r20x5x6.json``...), so it never replaces the headline file; ``--output FILE`` to write elsewhere, ``--no-write`` to skip. The forms besides
+(:func:`result_name`: ``export_speed_t2.json``, ``export_speed_r20x5x6.json``..., and the recorded
+``export_speed_t2_r60x5x6.json`` and ``export_speed_192x636_r30x3x2.json``), so it never replaces
+the headline file; ``--output FILE`` to write elsewhere, ``--no-write`` to skip. The forms besides
 "optimized" show what each part of the rewrite contributes: every graph of a run has the same
 weights (the checkpoint, or export_onnx's seeded random init) and the export's pipeline
 (fold_export_constants, then optimize_graph for the optimized forms).

@@ -11,7 +11,7 @@ builds, from a loaded METER, modules that compute the same function with a bette
   * The Linears run on 2-D tokens, so they export as Gemm, which fuses the MLP's ReLU.
   * LayerNorm stays fusable, and absorbs the biases of the Linears after it
     (:func:`fold_layernorm_bias`): q, k, v and the MLP's first Linear have no bias.
-  * q, k and v come from one Gemm (the scale in the q rows) and one 2-D Transpose to
+  * q, k and v come from one MatMul (no bias; the scale in the q rows) and one 2-D Transpose to
     channel-major (B, 4, rows, N), whose pieces the attention MatMuls take as they are. The
     scores are both MatMuls' A operand (queries x keys), so only the small v gets packed.
   * Softmax becomes Exp where :func:`attention_bounds` proves every score small enough for
@@ -204,7 +204,7 @@ def patch_sequences(tokens, b: int):
 
 class TokenAttention(nn.Module):
     """:class:`meter_edge.model.Attention` on the 2-D tokens of :func:`patch_tokens` (B*4*N,
-    dim). q, k and v come from one Gemm (the 1/sqrt(hd) scale folded into the q rows). One
+    dim). q, k and v come from one MatMul (bias-free; the 1/sqrt(hd) scale folded into the q rows). One
     Transpose makes its output channel-major, (B, 4, rows, N). That is a 2-D transpose of each
     image's (N, 2*rows) blocks, per ph, which onnxruntime runs fast. It leaves each patch
     offset's q^T, k^T and v^T contiguous. Where the scores are large, they are computed in

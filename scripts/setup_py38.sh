@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Create .venv38: the device runtime as JetPack 4.6 runs it, on Python 3.8 with Dockerfile.jetson's
 # runtime pins and no torch (onnxruntime's CPU build stands in for the board's GPU wheel, whose last
-# Python 3.8 release on PyPI is 1.19). tests/test_python38.py runs infer, check --load-io, bench and
-# eval with it against files the host made. Best effort: without a Python 3.8 (PYTHON38, python3.8
+# Python 3.8 release on PyPI is 1.19). tests/test_python38.py runs the device commands with it on an
+# ONNX file the host exported: infer, bench and eval (infer's depth and eval's metrics compared with
+# the host's), and check --save-io, whose saved inputs and outputs the host then compares with
+# check --load-io (the device -> host check). Best effort: without a Python 3.8 (PYTHON38, python3.8
 # on PATH, or pyenv's) or without the package index, it says so and the suite skips those tests.
 set -uo pipefail
 cd "$(dirname "$0")/.."

@@ -28,7 +28,8 @@ def fail(message: str, code: int = 2) -> "typer.Exit":
 
 
 def command(app: typer.Typer, name: str = None, **kwargs: Any) -> Callable:
-    """Register ``fn`` on ``app`` so that a MeterEdgeError ends in one line and exit code 2."""
+    """Register ``fn`` on ``app`` so that a MeterEdgeError ends in one line and its exit code (2, or 1
+    for a failed gate), Ctrl-C in exit code 130."""
 
     def deco(fn: Callable) -> Callable:
         @functools.wraps(fn)

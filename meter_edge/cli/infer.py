@@ -36,17 +36,17 @@ the arguments, the model and the output folder, also when its only input cannot 
 
 Examples:
 
-  meter-edge infer --sample --model nyu-xxs.onnx
+  meter-edge infer --sample --model export/meter_xxs_nyu_192x256_fp32.onnx
 
   meter-edge infer photos/ --variant xxs --dataset nyu -o depth/ --side-by-side
 
-  meter-edge infer 'shots/*.jpg' --model kitti-xxs.onnx --range image --json
+  meter-edge infer 'shots/*.jpg' --model export/meter_xxs_kitti_192x636_fp32.onnx --range image --json
 
-  meter-edge infer room.png --model nyu-xxs.onnx --pointcloud --fx 525 --fy 525
+  meter-edge infer room.png --model export/meter_xxs_nyu_192x256_fp32.onnx --pointcloud --fx 525 --fy 525
 
-  meter-edge infer clip.mp4 --model nyu-xxs.onnx --frames
+  meter-edge infer clip.mp4 --model export/meter_xxs_nyu_192x256_fp32.onnx --frames
 
-  meter-edge infer --camera 0 --model nyu-xxs.onnx --max-frames 300 --providers tensorrt,cuda
+  meter-edge infer --camera 0 --model export/meter_xxs_nyu_192x256_fp32.onnx --max-frames 300 --providers tensorrt,cuda
 """
 
 Upsampling = Enum("Upsampling", {"bilinear": "bilinear", "nearest": "nearest"}, type=str)
