@@ -32,7 +32,7 @@ sys.path.insert(0, str(REPO))
 
 from meter_edge.bench import RANDOM_INIT, run_benchmark  # noqa: E402
 from meter_edge.errors import MeterEdgeError  # noqa: E402
-from meter_edge.targets import available_cores, load_profile  # noqa: E402
+from meter_edge.targets import available_cores, host_cpu, load_profile  # noqa: E402
 
 PAPER = json.loads((SHARED / "spec" / "paper_results.json").read_text())
 GOAL_SPEEDUP = 3.0
@@ -101,7 +101,7 @@ def main(argv=None):
         print("nothing was measured", file=sys.stderr)
         return 1
     meta = {"started": started, "profile": profile.name, "host": platform.node(), "machine": platform.machine(),
-            "cpu": _cpu_name(), "cores_available": available_cores(), "loadavg_before": [round(x, 2) for x in load_before],
+            "cpu": host_cpu(), "cores_available": available_cores(), "loadavg_before": [round(x, 2) for x in load_before],
             "loadavg_after": [round(x, 2) for x in os.getloadavg()], "python": platform.python_version(),
             "runs": args.runs, "warmup": args.warmup, "threads_override": args.threads, "note": args.note, "versions": reports[0].get("versions", {})}
     goals = evaluate_goals(rows)
@@ -114,17 +114,6 @@ def main(argv=None):
     for g in goals:
         print("goal: %s -> %s (%s)" % (g["goal"], "PASS" if g["met"] else "FAIL", g["measured"]))
     return 0
-
-
-def _cpu_name():
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "?"
 
 
 def _find(rows, variant, dataset, backend):

@@ -78,6 +78,7 @@ def main(argv=None) -> int:
 
     from meter_edge.onnx_export import export_onnx
     from meter_edge.sizes import parse_input_size
+    from meter_edge.targets import available_cores, host_cpu
 
     size = parse_input_size(args.input_size)
     weights = SHARED / "weights" / ("build_model_best_nyu_%s" % args.variant)
@@ -171,8 +172,7 @@ def main(argv=None) -> int:
         "gate_max_abs_optimized": max(o.max_abs for o in fast.gate.outputs),
         "max_abs_vs_plain": {k: agree[k].max_abs for k in paths},
         "onnxruntime": ort.__version__, "torch": torch.__version__, "python": platform.python_version(),
-        "machine": "%s, %s, %d cores visible" % (platform.machine(), platform.processor() or "?",
-                                                  len(__import__("os").sched_getaffinity(0))),
+        "machine": "%s, %s, %d cores visible" % (platform.machine(), host_cpu(), available_cores()),
         "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
     }
     print(json.dumps(out, indent=2))

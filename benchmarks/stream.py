@@ -160,6 +160,7 @@ def main() -> None:
     ap.add_argument("--no-write", action="store_true", help="print only, keep the recorded results")
     args = ap.parse_args()
     import onnxruntime
+    from meter_edge.targets import available_cores, host_cpu
 
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
@@ -168,7 +169,7 @@ def main() -> None:
         frames = load_frames(args.frames)
         runs = [bench(model, frames, t, args.repeats, args.queue_size, folder, spin)
                 for t in args.threads for spin in ((True, False) if t > 1 else (True,))]
-    data = {"machine": platform.processor() or platform.machine(), "cpus": len(os.sched_getaffinity(0)),
+    data = {"machine": "%s, %s" % (platform.machine(), host_cpu()), "cpus": available_cores(),
             "load_average_before_after": [round(load_before, 2), round(os.getloadavg()[0], 2)],
             "python": platform.python_version(), "onnxruntime": onnxruntime.__version__,
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "model": "METER-xxs nyu 192x256 fp32",

@@ -48,7 +48,7 @@ from .cards import DEFAULT_DATASET, official_name
 from .errors import BackendUnavailableError, BudgetExceededError, InputError, MeterEdgeError, UsageError
 from .runtime.backends import CPU_EP, CUDA_EP, TRT_EP
 from .runtime.models import cached_export_path, find_cached_model
-from .targets import (JETSON_MODEL_ENV, Profile, available_cores, detect_jetson, jetson_model_env_ignored,
+from .targets import (JETSON_MODEL_ENV, Profile, available_cores, detect_jetson, host_cpu, jetson_model_env_ignored,
                       jetson_model_unknown, load_profile)
 
 BACKEND_CHOICES = ("auto", "onnxruntime", "tensorrt", "torch")
@@ -586,7 +586,8 @@ def _backend_label(choice: BackendChoice) -> str:
 def _host_label(device: Optional[str]) -> str:
     if device:
         return device
-    return "host %s (%s, %d cores available)" % (platform.node() or "?", platform.machine(), available_cores())
+    return "host %s (%s, %s, %d cores available)" % (platform.node() or "?", platform.machine(), host_cpu(),
+                                                       available_cores())
 
 
 def _is_paper_size(dataset: str, size: Sequence[int]) -> bool:

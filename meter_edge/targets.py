@@ -15,7 +15,7 @@ import platform
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Set, Tuple, Union
 
 from .cards import DATASET_NAMES, MIN_OPSET, PRECISIONS
 from .errors import ProfileError
@@ -390,6 +390,35 @@ def available_cores() -> int:
     if hasattr(os, "sched_getaffinity"):
         return len(os.sched_getaffinity(0))
     return os.cpu_count() or 1
+
+
+# The widest vector extension a CPU flag names, widest first: onnxruntime's CPU kernels (and so
+# which graph is fastest) depend on it, e.g. NCHWc convs in blocks of 16 channels on AVX-512, 8 on AVX2.
+SIMD_FLAGS = (("avx512f", "AVX-512"), ("avx2", "AVX2"), ("avx", "AVX"), ("sse4_2", "SSE4.2"),
+              ("sve", "SVE"), ("asimd", "NEON"))
+
+
+def host_cpu(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """The CPU's model name and its widest vector extension, e.g. "AMD EPYC, AVX2" or "Intel(R)
+    Xeon(R) Platinum 8481C, AVX-512" (from ``cpuinfo``; an aarch64 board's file names no model,
+    so its "CPU part" is quoted). "?" for what cannot be read."""
+    name, flags, part = None, set(), None  # type: Optional[str], Set[str], Optional[str]
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip().lower()
+                if key == "model name" and name is None:
+                    name = value.strip()
+                elif key in ("flags", "features") and not flags:
+                    flags = set(value.split())
+                elif key == "cpu part" and part is None:
+                    part = value.strip()
+    except OSError:
+        pass
+    simd = next((label for flag, label in SIMD_FLAGS if flag in flags), None)
+    name = name or (platform.processor() or None) or ("CPU part %s" % part if part else "?")
+    return "%s, %s" % (name, simd) if simd else name
 
 
 def host_memory_mb() -> int:

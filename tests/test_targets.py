@@ -3,6 +3,7 @@ import dataclasses
 import io
 import json
 import os
+import platform
 import re
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import pytest
 
 import meter_edge.targets as targets
 from meter_edge.errors import ProfileError
-from meter_edge.targets import (Profile, available_cores, default_profile_name, host_memory_mb, list_profiles,
+from meter_edge.targets import (Profile, available_cores, default_profile_name, host_cpu, host_memory_mb, list_profiles,
                                 load_profile, profile_dirs)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -333,3 +334,20 @@ def test_detect_jetson_on_a_host(board_files):
     assert not targets.jetson_model_unknown(None)
     board_files["/proc/device-tree/model"] = b"Raspberry Pi 4 Model B Rev 1.4\x00"   # a device tree, not a Jetson
     assert targets.detect_jetson() is None
+
+
+def test_host_cpu_names_the_model_and_the_widest_vector_extension(tmp_path):
+    # benchmark results quote it: which graph is fastest under onnxruntime depends on it
+    xeon = tmp_path / "xeon"
+    xeon.write_text("processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Platinum 8481C CPU @ 2.70GHz\n"
+                    "flags\t\t: fpu sse4_2 avx avx2 fma avx512f avx512bw\n\nprocessor\t: 1\n"
+                    "model name\t: Intel(R) Xeon(R) Platinum 8481C CPU @ 2.70GHz\nflags\t\t: fpu\n")
+    epyc = tmp_path / "epyc"
+    epyc.write_text("model name\t: AMD EPYC\nflags\t\t: fpu sse4_2 avx fma avx2\n")
+    nano = tmp_path / "nano"   # an aarch64 board's file: no model name, "Features", "CPU part"
+    nano.write_text("processor\t: 0\nBogoMIPS\t: 38.40\nFeatures\t: fp asimd evtstrm aes crc32\n"
+                    "CPU implementer\t: 0x41\nCPU part\t: 0xd07\n")
+    assert host_cpu(str(xeon)) == "Intel(R) Xeon(R) Platinum 8481C CPU @ 2.70GHz, AVX-512"
+    assert host_cpu(str(epyc)) == "AMD EPYC, AVX2"
+    assert host_cpu(str(nano)) in ("CPU part 0xd07, NEON", platform.processor() + ", NEON")
+    assert host_cpu(str(tmp_path / "missing")) in ("?", platform.processor())
