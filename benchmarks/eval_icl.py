@@ -59,12 +59,18 @@ def main():
         "",
     ]
     lines += ["    %s" % r["command"] for r in runs]
-    lines += ["", "| metric | metric depth | median scaling | paper, NYU Depth v2 test |", "|---|---|---|---|"]
+    lines += ["", "| metric | metric depth | median scaling | metric depth, pooled | median scaling, pooled "
+              "| paper, NYU Depth v2 test |", "|---|---|---|---|---|---|"]
     for key, label in ROWS:
         ref = paper.get(key) if paper else None
-        lines.append("| %s | %.3f | %.3f | %s |" % (label, runs[0]["mean"][key], runs[1]["mean"][key],
-                                                    "%.3f" % ref if ref is not None else ""))
+        lines.append("| %s | %.3f | %.3f | %.3f | %.3f | %s |" % (
+            label, runs[0]["mean"][key], runs[1]["mean"][key], runs[0]["pooled"][key], runs[1]["pooled"][key],
+            "%.3f" % ref if ref is not None else ""))
     lines += [
+        "",
+        "*Pooled*: every valid pixel of every image in one set before the metrics, as DenseDepth's NYU "
+        "evaluation does, instead of metrics per image and their mean (BTS, monodepth2); `eval` prints "
+        "both. The paper does not say which it uses.",
         "",
         "Reading: without scaling the NYU model overestimates this synthetic scene about twofold (mean "
         "median-scaling factor %.2f), so REL and delta1 are poor; with median scaling the relative structure "

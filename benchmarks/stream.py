@@ -125,6 +125,7 @@ def write_report(data: dict) -> None:
                  " / ".join(str(v) for v in data["load_average_before_after"])),
              "Model: %s; %d in-memory frames of %s; queue size %d; median of %d interleaved repeats." % (
                  data["model"], data["frames"], data["frame_size"], data["queue_size"], data["repeats"]),
+             "Command: `%s`." % data["command"],
              "Goal (issue 4): stream fps >= 0.8x bare fps.", "",
              "| ORT threads | spinning | bare fps | sequential, no sink | stream, no sink | sequential, video | stream, video "
              "| stream/bare (no sink) | stream/bare (video) | paired stream/bare (no sink) | paired stream/bare (video) |",
@@ -175,6 +176,7 @@ def main() -> None:
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "model": "METER-xxs nyu 192x256 fp32",
             "frames": args.frames, "frame_size": "%dx%d" % (frames[0].shape[1], frames[0].shape[0]),
             "queue_size": args.queue_size, "repeats": args.repeats, "runs": runs,
+            "command": " ".join(["python benchmarks/stream.py"] + sys.argv[1:]),
             "note": "The machine is shared (other engineers' jobs run on the same 2 cores), so absolute fps vary "
                     "between runs; the ratios of one run are measured interleaved on the same load. Stream mode "
                     "needs the bare model's CPU plus preprocess/postprocess (~4 ms/frame at 640x480) on a second "
