@@ -329,18 +329,30 @@ class TUMDataset(DepthDataset):
         return read_rgb(rgb_path), depth_from_scaled(raw, self.depth_scale, depth_path), str(rgb_path), str(depth_path)
 
 
+def read_text_lines(path: PathLike, what: str) -> List[str]:
+    """The lines of the text file ``path`` (a file list, an index file), or DataError naming
+    ``what`` it is when it cannot be read as UTF-8 text (an image given where a list belongs)."""
+    try:
+        with open(str(path), encoding="utf-8", newline="") as f:
+            return f.read().splitlines()
+    except UnicodeDecodeError:
+        raise DataError("%s %s is not a text file (not UTF-8): give the list of pairs, one per line"
+                        % (what, path)) from None
+    except OSError as exc:
+        raise DataError("%s %s cannot be read (%s)" % (what, path, exc.strerror or exc)) from None
+
+
 def _read_tum_list(path: Path) -> List[Tuple[float, str]]:
     out = []  # type: List[Tuple[float, str]]
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            line = line.strip()
-            if not line or line.startswith("#"):
-                continue
-            parts = line.split()
-            try:
-                out.append((float(parts[0]), parts[1]))
-            except (ValueError, IndexError):
-                raise DataError("%s line %d is not 'timestamp filename': %r" % (path, lineno, line[:80])) from None
+    for lineno, line in enumerate(read_text_lines(path, "TUM list"), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        try:
+            out.append((float(parts[0]), parts[1]))
+        except (ValueError, IndexError):
+            raise DataError("%s line %d is not 'timestamp filename': %r" % (path, lineno, line[:80])) from None
     return out
 
 
@@ -595,16 +607,15 @@ class NYUCSVDataset(DepthDataset):
             raise DataError("CSV list %s does not exist" % path)
         self.csv_path = path
         bases = (path.parent, path.parent.parent)
-        with open(path, newline="") as f:
-            for lineno, row in enumerate(csv.reader(f), 1):
-                if not row or not "".join(row).strip():
-                    continue
-                if len(row) < 2:
-                    raise DataError("%s line %d is not 'rgb,depth': %r" % (path, lineno, ",".join(row)[:80]))
-                rgb_rel, depth_rel = row[0].strip(), row[1].strip()
-                base = next((b for b in bases if (b / rgb_rel).is_file()), bases[0])
-                self.pairs.append((base / rgb_rel, base / depth_rel))
-                self.names.append(Path(rgb_rel).with_suffix("").as_posix())
+        for lineno, row in enumerate(csv.reader(read_text_lines(path, "CSV list")), 1):
+            if not row or not "".join(row).strip():
+                continue
+            if len(row) < 2:
+                raise DataError("%s line %d is not 'rgb,depth': %r" % (path, lineno, ",".join(row)[:80]))
+            rgb_rel, depth_rel = row[0].strip(), row[1].strip()
+            base = next((b for b in bases if (b / rgb_rel).is_file()), bases[0])
+            self.pairs.append((base / rgb_rel, base / depth_rel))
+            self.names.append(Path(rgb_rel).with_suffix("").as_posix())
         if not self.pairs:
             raise _no_pairs(path, "lines of 'rgb_path,depth_path'")
 
@@ -657,7 +668,8 @@ class KITTIDataset(DepthDataset):
         _require_dir(self.root, "data folder")
         list_file = Path(list_file)
         if not list_file.is_file():
-            raise DataError("file list %s does not exist" % list_file)
+            raise DataError("file list %s %s" % (list_file, "is a folder: give the list file in it"
+                                                 if list_file.is_dir() else "does not exist"))
         self.list_file = list_file
         self.depth_root = Path(depth_root) if depth_root is not None else self.root
         self._depth_root_given = depth_root is not None
@@ -666,24 +678,23 @@ class KITTIDataset(DepthDataset):
         looked = []  # type: List[Path]  # the first frame's ground-truth candidates, for the error
         looked_layout = ""  # and its line's layout
         no_rgb = []  # type: List[Path]
-        with open(list_file) as f:
-            for lineno, line in enumerate(f, 1):
-                parts = line.split()
-                if not parts:
-                    continue
-                rgb, candidates, layout = self._parse_line(parts, list_file, lineno)
-                depth = next((c for c in candidates if c.is_file()), None)
-                name = (rgb.relative_to(self.root).with_suffix("").as_posix()
-                        if self.root in rgb.parents else rgb.stem)
-                if depth is None:
-                    self.without_ground_truth.append(name)
-                    if not looked:
-                        looked, looked_layout = candidates, layout
-                    continue
-                if not rgb.is_file():
-                    no_rgb.append(rgb)
-                self.pairs.append((rgb, depth))
-                self.names.append(name)
+        for lineno, line in enumerate(read_text_lines(list_file, "file list"), 1):
+            parts = line.split()
+            if not parts:
+                continue
+            rgb, candidates, layout = self._parse_line(parts, list_file, lineno)
+            depth = next((c for c in candidates if c.is_file()), None)
+            name = (rgb.relative_to(self.root).with_suffix("").as_posix()
+                    if self.root in rgb.parents else rgb.stem)
+            if depth is None:
+                self.without_ground_truth.append(name)
+                if not looked:
+                    looked, looked_layout = candidates, layout
+                continue
+            if not rgb.is_file():
+                no_rgb.append(rgb)
+            self.pairs.append((rgb, depth))
+            self.names.append(name)
         if no_rgb:  # annotated frames without their image: a broken download, refused before any work
             raise DataError("%d frame(s) of %s have ground truth but no image, e.g. %s: pass the KITTI raw data "
                             "folder as --data" % (len(no_rgb), list_file, no_rgb[0]))

@@ -1,4 +1,5 @@
 """Dataset readers on ../shared/data and on small files each test writes."""
+import re
 from pathlib import Path
 
 import cv2
@@ -236,6 +237,26 @@ def test_kitti_both_list_styles(tmp_path):
 
 
 # --- bad input: one line naming the file -------------------------------------------------------
+
+def test_a_binary_file_given_as_a_list_is_named_not_a_traceback(tmp_path):
+    png = tmp_path / "room.png"
+    _write_rgb(png)
+    with pytest.raises(DataError, match=r"^CSV list %s is not a text file \(not UTF-8\): give the list of "
+                                        r"pairs, one per line$" % re.escape(str(png))):
+        open_dataset(png, "nyu-csv")
+    (tmp_path / "kd").mkdir()
+    with pytest.raises(DataError, match=r"^file list %s is not a text file" % re.escape(str(png))):
+        open_dataset(tmp_path / "kd", "kitti", list_file=png)
+    with pytest.raises(DataError, match=r"^file list %s is a folder: give the list file in it$"
+                                        % re.escape(str(tmp_path / "kd"))):
+        open_dataset(tmp_path / "kd", "kitti", list_file=tmp_path / "kd")
+    tum = tmp_path / "tum"
+    tum.mkdir()
+    (tum / "rgb.txt").write_bytes(png.read_bytes())
+    (tum / "depth.txt").write_text("0.0 depth/0.png\n")
+    with pytest.raises(DataError, match=r"^TUM list %s is not a text file" % re.escape(str(tum / "rgb.txt"))):
+        open_dataset(tum, "tum")
+
 
 def test_missing_and_empty_folders(tmp_path):
     with pytest.raises(DataError, match="data path .*nowhere does not exist"):
