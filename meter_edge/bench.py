@@ -45,8 +45,9 @@ import numpy as np
 from ._version import __version__
 from .atomic import check_output_file, write_text_atomic
 from .cards import DEFAULT_DATASET, official_name
-from .errors import BackendUnavailableError, BudgetExceededError, InputError, MeterEdgeError, UsageError
-from .runtime.backends import CPU_EP, CUDA_EP, TRT_EP
+from .errors import (BackendUnavailableError, BudgetExceededError, MeterEdgeError, ModelCardError,
+                     UsageError)
+from .runtime.backends import CPU_EP, CUDA_EP, TRT_EP, check_model_file
 from .runtime.models import cached_export_path, find_cached_model
 from .targets import (JETSON_MODEL_ENV, Profile, available_cores, detect_jetson, host_cpu, jetson_model_env_ignored,
                       jetson_model_unknown, load_profile)
@@ -382,9 +383,7 @@ def _open_model(model: Optional[Union[str, Path]], variant: Optional[str], datas
     card = None
     if model is not None:
         path = Path(model).expanduser()
-        if not path.is_file():
-            raise InputError("model %s does not exist: export one with `meter-edge export`, or pass --variant" % path)
-        target.path = path
+        target.path = path = check_model_file(path)
         target.card = card = _read_card(path)
         target.precision = card.precision if card is not None else None
     else:
@@ -614,11 +613,24 @@ def _ort_providers() -> List[str]:
 
 
 def _read_card(path: Path):
-    """The model card of an exported ONNX file, or None (then the input shape comes from the graph)."""
+    """The model card of an exported ONNX file, or None (then the input shape comes from the graph,
+    which must be static). Refuses, as infer does, a graph that is no depth model, or whose card
+    does not fit it (ModelCardError)."""
     from .runtime.backends import OnnxRuntimeRunner, read_card
+    from .runtime.estimator import check_depth_graph, check_graph_fits_card
 
     runner = OnnxRuntimeRunner(path, providers=[CPU_EP], threads=1)
-    return read_card(runner, str(path))
+    card = read_card(runner, str(path))
+    if card is not None:
+        check_graph_fits_card(runner, card, str(path))
+        return card
+    check_depth_graph(runner, str(path))
+    dims = list(runner.input_shape)[2:]
+    if not all(isinstance(v, int) and v > 0 for v in dims):
+        raise ModelCardError("%s has no meter-edge model card and a dynamic input size %s: bench times one "
+                             "fixed size; re-export it with `meter-edge export` (its card gives the size)"
+                             % (path, list(runner.input_shape)))
+    return None
 
 
 def _torch_model_args(card, variant: Optional[str], dataset: Optional[str], weights: Optional[str],

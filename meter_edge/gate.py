@@ -407,7 +407,8 @@ def load_io(path: Union[str, Path]) -> Tuple[List[GateCase], List[np.ndarray], D
     """Read a file written by :func:`save_io`: (cases, outputs, meta). Raise InputError if malformed."""
     p = Path(path)
     if not p.is_file():
-        raise InputError("io file %s does not exist: write one with `meter-edge check MODEL --save-io FILE`" % p)
+        raise InputError("io file %s %s: write one with `meter-edge check MODEL --save-io FILE`"
+                         % (p, "is a folder, not an .npz file" if p.is_dir() else "does not exist"))
     try:
         with np.load(str(p), allow_pickle=False) as z:
             meta = json.loads(bytes(z["meta"]).decode())

@@ -97,6 +97,44 @@ def test_bench_bad_profile_file_and_missing_model(tmp_path, tiny_model):
     assert res.exit_code == 2 and "does not exist: create it" in _err(res)
 
 
+def _graph(path, in_shape, out_shape):
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, in_shape)
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, out_shape)
+    node = helper.make_node("Identity", ["x"], ["y"])
+    m = helper.make_model(helper.make_graph([node], "g", [x], [y]), opset_imports=[helper.make_opsetid("", 13)])
+    m.ir_version = 7
+    onnx.save(m, str(path))
+    return path
+
+
+def test_bench_refuses_what_is_no_depth_model_as_infer_does(tmp_path):
+    # a vector model, an image-to-image one, a card-less graph of dynamic size, a folder: each one
+    # line before anything is measured (they used to be timed at a meaningless shape)
+    cases = [
+        (_graph(tmp_path / "vec.onnx", [1, 10], [1, 10]), "vec.onnx takes input of shape [1, 10], not an image "
+                                                          "[N, 3, H, W]: it is not a METER depth model"),
+        (_graph(tmp_path / "ident.onnx", [1, 3, 8, 8], [1, 3, 8, 8]),
+         "ident.onnx answers with shape [1, 3, 8, 8], not a depth map [N, 1, h, w]: it is not a METER depth model"),
+        (_graph(tmp_path / "dyn.onnx", [1, 3, "H", "W"], [1, 3, "H", "W"]), "not a depth map"),
+    ]
+    for path, message in cases:
+        res = runner.invoke(app, ["bench", "--profile", "host", "--model", str(path), "--runs", "2"])
+        err = _err(res)
+        assert res.exit_code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    dyn = tmp_path / "dyn1.onnx"
+    _graph(dyn, [1, 3, "H", "W"], [1, 1, "H", "W"])
+    res = runner.invoke(app, ["bench", "--profile", "host", "--model", str(dyn), "--runs", "2"])
+    assert res.exit_code == 2 and _err(res).strip() == (
+        "error: %s has no meter-edge model card and a dynamic input size [1, 3, 'H', 'W']: bench times one fixed "
+        "size; re-export it with `meter-edge export` (its card gives the size)" % dyn)
+    (tmp_path / "adir").mkdir()
+    res = runner.invoke(app, ["bench", "--profile", "host", "--model", str(tmp_path / "adir")])
+    assert res.exit_code == 2 and "adir is a folder, not a model file" in _err(res)
+
+
 def test_bench_budget_failure_in_subprocess(tiny_model, tmp_path):
     f = tmp_path / "ten-mb.toml"
     f.write_text(NANO_TOML.replace("budget_mb = 2100", "budget_mb = 10"))

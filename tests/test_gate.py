@@ -1,6 +1,7 @@
 """The equivalence gate's comparison rule, report and io files (numpy only), and the gate
 failing on a deliberately perturbed graph (real onnxruntime session, real checkpoint)."""
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -156,6 +157,9 @@ def test_io_file_round_trip_and_bad_files(tmp_path):
         gate.load_io(other)
     with pytest.raises(InputError, match="does not exist"):
         gate.load_io(tmp_path / "missing.npz")
+    with pytest.raises(InputError, match=r"io file %s is a folder, not an \.npz file: write one with"
+                                         % re.escape(str(tmp_path))):
+        gate.load_io(tmp_path)
     with pytest.raises(OutputError, match="does not exist: create it or choose another --save-io"):
         gate.save_io(tmp_path / "nope" / "io.npz", cases, outs, card)
 

@@ -155,10 +155,8 @@ def check_graph_fits_card(runner: Any, card: ModelCard, source: str, size_from: 
     H, W other than the card's, output not one channel. ``size_from`` says where the card's
     input size came from, for the message: "card" (the file's own), "--input-size" (the user's
     flag, card-less file) or "override" (card_overrides). Raises ModelCardError."""
+    check_depth_graph(runner, source)
     shape = list(runner.input_shape)
-    if len(shape) != 4 or (isinstance(shape[1], int) and shape[1] != 3):
-        raise ModelCardError("%s takes input of shape %s, not an image [N, 3, H, W]: it is not a METER "
-                             "depth model; export one with `meter-edge export`" % (source, shape))
     static = [v for v in shape[2:] if isinstance(v, int)]
     if len(static) == 2 and tuple(static) != tuple(card.input_size):
         graph, want = "%dx%d" % tuple(static), "%dx%d" % tuple(card.input_size)
@@ -170,6 +168,15 @@ def check_graph_fits_card(runner: Any, card: ModelCard, source: str, size_from: 
                                  "the override or make it %s" % (source, graph, want, graph))
         raise ModelCardError("%s takes %s images but its card says %s: the card does not match the graph; "
                              "re-export it with `meter-edge export`" % (source, graph, want))
+
+
+def check_depth_graph(runner: Any, source: str) -> None:
+    """Refuse a graph that is no depth network whatever its card: input not an image [N, 3, H, W],
+    or output not a depth map [N, 1, h, w]. Raises ModelCardError."""
+    shape = list(runner.input_shape)
+    if len(shape) != 4 or (isinstance(shape[1], int) and shape[1] != 3):
+        raise ModelCardError("%s takes input of shape %s, not an image [N, 3, H, W]: it is not a METER "
+                             "depth model; export one with `meter-edge export`" % (source, shape))
     outs = runner.session.get_outputs() if hasattr(runner, "session") else []
     if outs:
         oshape = list(outs[0].shape)
