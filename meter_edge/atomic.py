@@ -8,7 +8,7 @@ import errno
 import os
 import tempfile
 from pathlib import Path
-from typing import Iterator, Optional, Union
+from typing import Iterator, Optional, Sequence, Union
 
 from .errors import OutputError
 
@@ -21,14 +21,19 @@ FILE_MODE = 0o666 & ~_UMASK
 
 
 def check_output_file(path: PathLike, overwrite: bool = False, option: str = "--output",
-                      example: str = "out.json") -> Path:
+                      example: str = "out.json", suffixes: Sequence[str] = ()) -> Path:
     """Refuse, before any work, an output path that cannot become a new file: a folder, an
-    existing file (unless ``overwrite``), a missing or unwritable parent folder. ``option`` names
-    the flag in the messages; ``example`` is a file name to suggest when a folder was given."""
+    existing file (unless ``overwrite``), a missing or unwritable parent folder, and, where
+    ``suffixes`` are given, a name with another extension (what is written is that format,
+    whatever the name). ``option`` names the flag in the messages; ``example`` is a file name to
+    suggest."""
     p = Path(path).expanduser()
     try:  # a stat can fail beyond "missing": a name too long for the filesystem, a loop of links...
         if p.is_dir():
             raise OutputError("%s is a folder: give a file path such as %s" % (p, p / example))
+        if suffixes and p.suffix.lower() not in suffixes:
+            raise OutputError("%s %s must end in %s: e.g. %s %s" % (option, p, " or ".join(suffixes), option,
+                                                                   p.with_name(p.stem + suffixes[0]).name))
         if p.exists() and not overwrite:
             raise OutputError("%s exists: pass --overwrite to replace it, or choose another %s" % (p, option))
         parent = p.parent
@@ -50,6 +55,8 @@ def probe_writable(folder: PathLike) -> Optional[str]:
     try:
         fd, probe = tempfile.mkstemp(prefix=".meter-edge.", suffix=".probe", dir=str(folder))
     except OSError as exc:
+        if exc.errno == errno.ENOENT and os.path.isdir(str(folder)):  # /proc, sysfs: no new files there
+            return "it takes no new files"
         return exc.strerror or str(exc)
     os.close(fd)
     os.unlink(probe)

@@ -328,7 +328,8 @@ def _check_output(output: Optional[Union[str, Path]], overwrite: bool) -> Option
                          "or leave out --overwrite")
     if output is None:
         return None
-    return check_output_file(output, overwrite=overwrite, option="--output", example="bench.json")
+    return check_output_file(output, overwrite=overwrite, option="--output", example="bench.json",
+                             suffixes=(".json",))
 
 
 def _backend_here(requested: str, device: Optional[str]) -> BackendChoice:
@@ -1012,9 +1013,10 @@ def _child_main() -> int:
 def write_report(report: BenchReport, path: Union[str, Path], overwrite: bool = False) -> Path:
     """Write the report JSON to ``path`` atomically (temp file in the same folder, then rename).
 
-    Raises OutputError when ``path`` is a folder, exists (unless ``overwrite``), or its folder is
-    missing or not writable. (run_benchmark's ``output`` checks the same before measuring.)"""
-    p = check_output_file(path, overwrite=overwrite, option="--output", example="bench.json")
+    Raises OutputError when ``path`` is a folder, does not end in .json, exists (unless
+    ``overwrite``), or its folder is missing or not writable. (run_benchmark's ``output`` checks
+    the same before measuring.)"""
+    p = check_output_file(path, overwrite=overwrite, option="--output", example="bench.json", suffixes=(".json",))
     return write_text_atomic(p, json.dumps(report.to_dict(include_latencies=True), indent=2) + "\n")
 
 

@@ -219,12 +219,7 @@ def check_per_image_path(path: Union[str, Path], overwrite: bool = False) -> Pat
     """Refuse, before any work, a --per-image path that cannot become a new .csv/.json file (a
     folder, an existing file without ``overwrite``, a missing or unwritable folder, another
     extension). OutputError."""
-    p = Path(path).expanduser()
-    if p.is_dir():
-        return check_output_file(p, overwrite, option="--per-image", example="rows.csv")  # says "is a folder"
-    if p.suffix.lower() not in (".csv", ".json"):
-        raise OutputError("per-image output %s must end in .csv or .json: e.g. --per-image rows.csv" % p)
-    return check_output_file(p, overwrite, option="--per-image", example="rows.csv")
+    return check_output_file(path, overwrite, option="--per-image", example="rows.csv", suffixes=(".csv", ".json"))
 
 
 def _check_protocol(cap_m: Optional[float], min_m: Optional[float], limit: Optional[int]) -> None:

@@ -387,9 +387,9 @@ def run_gate(model_path: Union[str, Path], reference: Callable[[np.ndarray], np.
 def save_io(path: Union[str, Path], cases: Sequence[GateCase], outputs: Sequence[np.ndarray],
             card: ModelCard, providers: Sequence[str] = (), overwrite: bool = False) -> Path:
     """Write inputs, outputs, case names and the card to an ``.npz`` atomically (exactly at
-    ``path``, whatever its suffix). Raises OutputError when ``path`` is a folder, exists (unless
-    ``overwrite``), or its folder is missing or not writable."""
-    p = check_output_file(path, overwrite=overwrite, option="--save-io", example="io.npz")
+    ``path``, which must end in .npz). Raises OutputError when ``path`` is a folder, has another
+    extension, exists (unless ``overwrite``), or its folder is missing or not writable."""
+    p = check_output_file(path, overwrite=overwrite, option="--save-io", example="io.npz", suffixes=(".npz",))
     arrays = {}  # type: Dict[str, Any]
     for i, ((name, x, real), y) in enumerate(zip(cases, outputs)):
         arrays["input_%03d" % i] = x

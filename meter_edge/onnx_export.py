@@ -28,13 +28,15 @@ OUTPUT_NAME = "depth"
 
 
 def sidecar_path(onnx_path: Union[str, Path]) -> Path:
+    """The model card beside an export: ``m.onnx`` -> ``m.json`` (any case of .onnx); a file of
+    another name (written before exports required .onnx) -> its name + ``.json``."""
     p = Path(onnx_path)
-    return p.with_suffix(p.suffix + ".json") if p.suffix != ".onnx" else p.with_suffix(".json")
+    return p.with_suffix(p.suffix + ".json") if p.suffix.lower() != ".onnx" else p.with_suffix(".json")
 
 
 def check_output_path(path: Union[str, Path], overwrite: bool) -> Path:
     """Refuse an existing file (without overwrite) or a missing/unwritable folder, before any work."""
-    return check_output_file(path, overwrite, option="--output", example="model.onnx")
+    return check_output_file(path, overwrite, option="--output", example="model.onnx", suffixes=(".onnx",))
 
 
 def check_sidecar_path(side: Path, onnx_path: Path, overwrite: bool) -> None:

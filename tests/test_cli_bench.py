@@ -95,6 +95,11 @@ def test_bench_bad_profile_file_and_missing_model(tmp_path, tiny_model):
     res = runner.invoke(app, ["bench", "--profile", "host", "--model", str(tiny_model),
                               "--output", str(tmp_path / "no" / "r.json")])
     assert res.exit_code == 2 and "does not exist: create it" in _err(res)
+    res = runner.invoke(app, ["bench", "--profile", "host", "--model", str(tiny_model),
+                              "--output", str(tmp_path / "r.txt")])
+    assert res.exit_code == 2 and _err(res).strip() == (
+        "error: --output %s must end in .json: e.g. --output r.json" % (tmp_path / "r.txt"))
+    assert not (tmp_path / "r.txt").exists()
 
 
 def _graph(path, in_shape, out_shape):

@@ -76,6 +76,9 @@ def test_bad_output_paths_are_one_line_errors(tmp_path):
     assert res.exit_code == 2 and "does not exist: create it or choose another --output" in _stderr(res)
     res = _cli("export", *SMALL, "-o", "/sys/m.onnx")
     assert res.exit_code == 2 and "error: folder /sys is not writable" in _stderr(res)
+    res = _cli("export", *SMALL, "-o", "/proc/m.onnx")   # ENOENT there, for a folder that exists
+    assert res.exit_code == 2 and _stderr(res) == ("error: folder /proc is not writable (it takes no new files): "
+                                                   "choose another --output\n")
     existing = tmp_path / "m.onnx"
     existing.write_text("keep")
     res = _cli("export", *SMALL, "-o", existing)
@@ -108,12 +111,16 @@ def test_the_default_output_folder_is_refused_like_an_explicit_one(tmp_path, mon
     assert res.exit_code == 1 and list(tmp_path.iterdir()) == []
 
 
-def test_an_output_name_without_onnx_suffix_is_still_an_onnx_file(tmp_path):
-    # The temporary file ends in .onnx whatever the name (onnx.load reads .json names as JSON).
-    res = _cli("export", *SMALL, "-o", tmp_path / "m.json")
+def test_an_output_name_without_the_onnx_suffix_is_refused(tmp_path):
+    # m.txt would be an ONNX file under another name, its card m.txt.json: refused before any work
+    for name in ("m.txt", "m.json", "m"):
+        res = _cli("export", *SMALL, "-o", tmp_path / name)
+        assert res.exit_code == 2 and _stderr(res) == ("error: --output %s must end in .onnx: e.g. --output "
+                                                       "%s.onnx\n" % (tmp_path / name, name.split(".")[0]))
+    assert list(tmp_path.iterdir()) == []
+    res = _cli("export", *SMALL, "-o", tmp_path / "M.ONNX")                   # the suffix in any case
     assert res.exit_code == 0, res.output
-    assert onnx.load_model_from_string((tmp_path / "m.json").read_bytes()).graph.input[0].name == "image"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "m.json.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["M.ONNX", "M.json"]
 
 
 def test_a_gate_image_that_does_not_decode_is_refused_before_the_export(tmp_path):

@@ -177,10 +177,15 @@ def test_save_io_refuses_folders_and_existing_files_and_keeps_the_name(tmp_path)
     assert gate.load_io(p)[1][0][0, 0, 0, 0] == 8.0
     with pytest.raises(OutputError, match=r"is a folder: give a file path such as .*io.npz"):
         gate.save_io(tmp_path, cases, outs, card)
-    # no .npz suffix: written exactly there (np.savez would add one), nothing else left
-    bare = gate.save_io(tmp_path / "device_io", cases, outs, card)
-    assert bare.stat().st_size > 0 and gate.load_io(bare)[1][0][0, 0, 0, 0] == 7.0
-    assert sorted(x.name for x in tmp_path.iterdir()) == ["device_io", "io.npz"]
+    # another suffix is refused (np.savez would have added one; a .txt holding an npz misleads)
+    for name in ("device_io", "h.txt"):
+        with pytest.raises(OutputError, match=r"^--save-io %s must end in \.npz: e.g. --save-io %s\.npz$"
+                                              % (re.escape(str(tmp_path / name)), name.split(".")[0])):
+            gate.save_io(tmp_path / name, cases, outs, card)
+    # an .NPZ name is written exactly there, nothing else left
+    upper = gate.save_io(tmp_path / "D.NPZ", cases, outs, card)
+    assert upper.stat().st_size > 0 and gate.load_io(upper)[1][0][0, 0, 0, 0] == 7.0
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["D.NPZ", "io.npz"]
 
 
 @pytest.fixture(scope="module")
