@@ -64,7 +64,8 @@ def make_video(path, n=5, size=(64, 48), fourcc="MJPG"):
 # --- 1 and 7: options for card-less files, on a carded model -----------------------------------
 
 @pytest.mark.parametrize("flag,value,card", [("--unit", "m", "cm"), ("--normalize", "unit", "standardize"),
-                                             ("--input-size", "121x128", "192x256"), ("--dataset", "kitti", "nyu")])
+                                             ("--input-size", "121x128", "192x256"), ("--dataset", "kitti", "nyu"),
+                                             ("--input-size", "7x9", "192x256")])  # not "try 57x57" first
 def test_card_less_options_on_a_carded_model_are_refused(nyu_xxs_onnx, tmp_path, flag, value, card):
     out = tmp_path / "out"
     line = refused(infer("--sample", "--model", nyu_xxs_onnx, flag, value, "-o", out), out=out)

@@ -24,7 +24,7 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tupl
 
 from ..cards import DEFAULT_DATASET
 from ..atomic import current_dir
-from ..errors import UsageError
+from ..errors import MeterEdgeError, UsageError
 from . import batch
 from .preprocess import GRAYSCALE_WARNING
 
@@ -112,6 +112,19 @@ class InferOutcome:
         return None
 
 
+def _refuse_input_size_for_card(req: InferRequest) -> None:
+    """UsageError when ``req.model`` has a model card (its size is the card's, --input-size is
+    for card-less files); nothing otherwise."""
+    if req.model is None:
+        return
+    from .backends import read_card, read_onnx_metadata
+
+    card = read_card(read_onnx_metadata(Path(req.model).expanduser()), str(req.model))
+    if card is not None:
+        raise UsageError("--input-size %s is for card-less models: %s's card says %dx%d; drop --input-size"
+                         % (req.input_size, req.model, card.input_size[0], card.input_size[1]))
+
+
 def check_request(req: InferRequest) -> Tuple[batch.InputPlan, Optional[List[str]]]:
     """Refuse, before any work, what the request alone or its inputs and outputs rule out.
     Returns the input plan and the full provider names."""
@@ -127,10 +140,15 @@ def check_request(req: InferRequest) -> Tuple[batch.InputPlan, Optional[List[str
     providers = check_providers(list(req.providers) if req.providers else None)
     if req.depth_cap is not None:
         check_depth_cap(req.depth_cap)
-    if req.input_size:
-        parse_input_size(req.input_size)
     if req.model is not None:
         check_model_file(Path(req.model).expanduser())
+    if req.input_size:
+        try:
+            parse_input_size(req.input_size)
+        except MeterEdgeError:
+            # a carded file refuses any --input-size: say that first, not how to fix a size it refuses
+            _refuse_input_size_for_card(req)
+            raise
     names = list(req.inputs or [])
     if req.sample:
         names.append(str(sample_image_path()))
