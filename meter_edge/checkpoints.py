@@ -131,7 +131,9 @@ def load_weights_into(model: torch.nn.Module, weights: Union[str, Path, dict]) -
         found = detect_variant(sd)
         if found is not None:
             raise VariantMismatchError(source, found, model.variant)
-        raise CheckpointError("%s does not fit METER-%s: %d missing or mis-shaped keys (first: %s), %d unexpected"
+        raise CheckpointError("%s does not fit METER-%s: %d missing or mis-shaped keys (first: %s), %d unexpected: "
+                              "it is no METER checkpoint of any variant; pass one `meter-edge train` wrote, or an "
+                              "official one (`meter-edge weights`)"
                               % (source, model.variant, len(mismatch), (mismatch or extra)[0], len(extra)))
     model.load_state_dict(sd, strict=True)
     return path

@@ -208,7 +208,7 @@ def _require_dir(path: Path, what: str) -> None:
     if not path.exists():
         raise DataError("%s %s does not exist" % (what, path))
     if not path.is_dir():
-        raise DataError("%s %s is not a folder" % (what, path))
+        raise DataError("%s %s is a file, not a folder: pass the folder that holds the data" % (what, path))
 
 
 def _no_pairs(path: Path, expected: str) -> DataError:

@@ -73,8 +73,10 @@ def resolve_tolerance(precision: str, atol: Optional[float] = None, rtol: Option
     base = DEFAULT_TOLERANCES[precision]
     t = Tolerance(base.atol if atol is None else real_number(atol, "--atol"),
                   base.rtol if rtol is None else real_number(rtol, "--rtol"))
-    if not (t.atol >= 0 and t.rtol >= 0):
-        raise UsageError("tolerances must be >= 0, got atol=%r rtol=%r" % (t.atol, t.rtol))
+    for flag, value, default in (("--atol", t.atol, base.atol), ("--rtol", t.rtol, base.rtol)):
+        if value < 0:
+            raise UsageError("%s %g: tolerances must be >= 0 (0 demands equality): leave %s out for the %s "
+                             "default %g" % (flag, value, flag, precision, default))
     return t
 
 

@@ -23,8 +23,10 @@ def real_number(value: Any, option: str) -> float:
     if not isinstance(value, bool):
         try:
             f = float(value)
-            if math.isfinite(f):
-                return f
         except (TypeError, ValueError, OverflowError):
-            pass
+            f = None
+        if f is not None and math.isfinite(f):
+            return f
+        if f is not None and not math.isnan(f):
+            raise UsageError("%s %r is infinite: give a finite number" % (option, value))
     raise UsageError("%s %r is not a number" % (option, value))

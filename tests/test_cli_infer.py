@@ -292,7 +292,8 @@ def bad_input_cases(tmp_path, nyu_xxs_onnx):
         ([str(tmp_path / "*.jpeg"), *m], "no file matches"),
         ([tmp_path / "junk.avi", *m], "cannot open %s: not a video" % (tmp_path / "junk.avi")),
         (["--camera", "99", *m], "cannot open camera 99"),
-        ([IMG1, "--model", tmp_path / "fake.onnx"], "is not a model onnxruntime can load"),
+        ([IMG1, "--model", tmp_path / "fake.onnx"], "failed:Protobuf parsing failed.)"
+                                                    ": re-export it with `meter-edge export`"),
         ([IMG1, "--model", tmp_path / "nope.onnx"], "nope.onnx does not exist"),
         ([IMG1, "--model", nyu_xxs_onnx, "--variant", "xxs"], "give --model or --variant, not both"),
         ([IMG1, *m, "--max-frames", "3"], "--max-frames applies to a video"),

@@ -186,6 +186,9 @@ def test_errors_are_the_only_line_even_after_checks_that_need_the_model(nyu_xxs_
     assert sorted(p.name for p in out.iterdir()) == before
     refused(infer("--camera", "99", "--model", nyu_xxs_onnx, "-o", tmp_path / "cam"), "cannot open camera 99",
             out=tmp_path / "cam")
+    line = refused(infer("--sample", "--camera", "0", "--model", nyu_xxs_onnx, "-o", tmp_path / "cam"),
+                   "--sample and --camera", out=tmp_path / "cam")
+    assert line == "--sample and --camera are two inputs and a camera runs alone: drop one of them"
     (tmp_path / "file").write_text("x")
     refused(infer(IMG1, "--model", nyu_xxs_onnx, "-o", tmp_path / "file"), "file exists and is not a folder")
     refused(infer(IMG1, "--model", nyu_xxs_onnx, "-o", tmp_path / "file" / "sub"), "cannot create folder")

@@ -84,8 +84,11 @@ def test_default_tolerances_and_overrides():
     assert gate.resolve_tolerance("fp32") == gate.Tolerance(1e-2, 1e-4)
     assert gate.resolve_tolerance("fp16") == gate.Tolerance(3.0, 1e-2)
     assert gate.resolve_tolerance("fp32", atol=0.5) == gate.Tolerance(0.5, 1e-4)
-    with pytest.raises(UsageError, match="tolerances must be >= 0"):
+    with pytest.raises(UsageError, match=r"^--rtol -1: tolerances must be >= 0 \(0 demands equality\): leave --rtol "
+                                         r"out for the fp32 default 0\.0001$"):
         gate.resolve_tolerance("fp32", rtol=-1)
+    with pytest.raises(UsageError, match=r"^--atol -1: tolerances must be >= 0 .* for the fp16 default 3$"):
+        gate.resolve_tolerance("fp16", atol="-1")
 
 
 def test_report_table_json_and_failure_message():

@@ -268,7 +268,7 @@ def test_the_dataset_defaults_to_the_weights_own(tmp_path):
     (dict(fp16=True, fp16_keep_fp32="none,layernorm"), UsageError,
      "^--fp16-keep-fp32 none,layernorm: none cannot be combined with other values; pass none alone"),
     (dict(fp16_keep_fp32="softmax,layernorm"), UsageError, "--fp16-keep-fp32 only applies with --fp16"),
-    (dict(atol=-1.0), UsageError, "tolerances must be >= 0"),
+    (dict(atol=-1.0), UsageError, "--atol -1: tolerances must be >= 0"),
     (dict(gate_images=["/nonexistent.png"]), UsageError, "gate image /nonexistent.png does not exist"),
     (dict(gate_images=["/tmp"]), UsageError, "^gate image /tmp is a folder, not an image file: pass an image file to "
                                              "--image"),

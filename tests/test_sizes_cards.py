@@ -123,6 +123,9 @@ def test_library_numbers_are_checked_once_with_the_option_named():
     for bad in ("a", float("nan"), False, None):
         with pytest.raises(UsageError, match=r"^--atol .* is not a number$"):
             real_number(bad, "--atol")
+    for bad in ("inf", float("-inf"), "1e999"):
+        with pytest.raises(UsageError, match=r"^--atol .* is infinite: give a finite number$"):
+            real_number(bad, "--atol")
     assert _check_counts(5.0, "2") == (5, 2)                        # was "--runs must be at least 1, got 5.0"
     with pytest.raises(UsageError, match="--atol 'a' is not a number"):
         resolve_tolerance("fp32", atol="a")

@@ -194,7 +194,8 @@ class OnnxRuntimeRunner:
             self.session = ort.InferenceSession(str(path), sess_options=opts, providers=plist)
         except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph/... types
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise InputError("%s is not a model onnxruntime can load (%s)" % (path, first[:200])) from None
+            raise InputError("%s is not a model onnxruntime can load (%s): re-export it with `meter-edge export`, or "
+                             "copy it again if it was cut short" % (path, first[:200])) from None
         self.path = path
         self.threads = threads
         inp = self.session.get_inputs()[0]

@@ -135,6 +135,8 @@ def check_request(req: InferRequest) -> Tuple[batch.InputPlan, Optional[List[str
 
     if req.model is not None and req.variant is not None:
         raise UsageError("give --model or --variant, not both")
+    if req.sample and req.camera is not None:
+        raise UsageError("--sample and --camera are two inputs and a camera runs alone: drop one of them")
     if req.threads is not None:
         check_threads(req.threads)
     providers = check_providers(list(req.providers) if req.providers else None)
