@@ -143,3 +143,16 @@ def test_bad_config_and_shapes():
     rgb, depth = _pair()
     with pytest.raises(UsageError, match="same size"):
         augment(rgb, depth[:5], make_rng(0))
+
+
+def test_random_crop_reaches_every_window_position():
+    # a fixed scale: top takes every value 0..h-ch and left 0..w-cw (the bottom and right edges too)
+    rgb, depth = _pair(10, 20)
+    tops, lefts = set(), set()
+    for seed in range(300):
+        _, _, a = augment(rgb, depth, make_rng(seed), _only("p_crop", crop_scale=(0.5, 0.5)))
+        top, left, ch, cw = a["crop"]
+        assert (ch, cw) == (5, 10)
+        tops.add(top)
+        lefts.add(left)
+    assert tops == set(range(6)) and lefts == set(range(11))

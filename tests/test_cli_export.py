@@ -286,3 +286,17 @@ def test_help_gives_atol_in_the_output_unit():
     text = " ".join(res.output.replace("│", " ").split())
     assert "Absolute tolerance in the model's output unit, cm NYU, dm KITTI (default fp32 0.01, fp16 3: 3 cm NYU, " \
            "30 cm KITTI)." in text
+
+
+def test_check_refuses_io_saved_for_another_random_init_seed(tmp_path):
+    # two --random-init exports differ only in their seed (no checkpoint sha256 to tell them apart)
+    a, b, io = tmp_path / "a.onnx", tmp_path / "b.onnx", tmp_path / "io.npz"
+    from meter_edge.onnx_export import export_onnx
+
+    assert _cli("export", *SMALL, "-o", a).exit_code == 0
+    export_onnx("xxs", random_init=True, input_size=(64, 64), seed=1, output=b, gate=False)   # the library's seed
+    assert _cli("check", a, "--save-io", io).exit_code == 0
+    res = _cli("check", b, "--load-io", io)
+    assert res.exit_code == 2 and _stderr(res) == (
+        "error: io file %s was saved for another model than %s (its card has random_init_seed 0, not 1): use the io "
+        "file saved with this model\n" % (io, b))

@@ -398,6 +398,8 @@ def test_predictions_are_clamped_once_to_the_evaluation_cap(tmp_path):
         assert rep.per_image[0]["rmse_m"] == pytest.approx(want["rmse_m"], rel=1e-6)
         assert abs(want["rmse_m"] - card_clamped["rmse_m"]) > 0.05
         assert "clamped once to [min, cap]" in rep.protocol["prediction"]
+    with pytest.raises(UsageError, match=r"^evaluation needs cap > min >= 0 \(metres\), got cap 10\.0, min -1\.0$"):
+        evaluate(ds, TorchPredictor(card, model=model), cap_m=10.0, min_m=-1.0, limit=1)
     # the ONNX path hands the same raw metres to the evaluator
     torch.save(model.state_dict(), str(tmp_path / "big.pt"))
     onnx_path = export_onnx("test", dataset="nyu", weights=str(tmp_path / "big.pt"), input_size=(64, 64),

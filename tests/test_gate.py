@@ -81,6 +81,7 @@ def test_nan_or_inf_on_either_side_fails_whatever_the_tolerances():
 
 
 def test_default_tolerances_and_overrides():
+    assert not gate.GateReport(gate.Tolerance(1e-2, 1e-4), "fp32", []).passed     # nothing compared: no pass
     assert gate.resolve_tolerance("fp32") == gate.Tolerance(1e-2, 1e-4)
     assert gate.resolve_tolerance("fp16") == gate.Tolerance(3.0, 1e-2)
     assert gate.resolve_tolerance("fp32", atol=0.5) == gate.Tolerance(0.5, 1e-4)

@@ -64,6 +64,35 @@ def test_fold_conv_pairs_leaves_pairs_with_activation_or_fanout():
     assert graph_opt.fold_conv_pairs(fan) == 0
 
 
+def test_fold_conv_pairs_leaves_strided_or_grouped_pairs():
+    # a strided 1x1 samples the 3x3's output, a grouped 3x3 mixes no channels: neither composes
+    # into one group-1 conv as the fold writes it, so both stay as they are (and compute the same)
+    w3, w1 = RNG.standard_normal((4, 4, 3, 3)), RNG.standard_normal((5, 4, 1, 1))
+    strided = _model([helper.make_node("Conv", ["x", "w3"], ["t"], pads=[1, 1, 1, 1]),
+                      helper.make_node("Conv", ["t", "w1"], ["y"], strides=[2, 2])],
+                     {"w3": w3, "w1": w1}, (1, 5, 5, 6))
+    grouped = _model([helper.make_node("Conv", ["x", "w3"], ["t"], pads=[1, 1, 1, 1], group=4),
+                      helper.make_node("Conv", ["t", "w1"], ["y"])],
+                     {"w3": RNG.standard_normal((4, 1, 3, 3)), "w1": w1}, (1, 5, 9, 11))
+    for m in (strided, grouped):
+        want = _run(m, X)
+        assert graph_opt.fold_conv_pairs(m) == 0
+        assert [n.op_type for n in m.graph.node] == ["Conv", "Conv"]
+        np.testing.assert_array_equal(_run(m, X), want)
+
+
+def test_split_concat_convs_leaves_a_concat_that_feeds_more_than_the_conv():
+    inits = {"w": RNG.standard_normal((5, 7, 3, 3)), "wa": RNG.standard_normal((3, 4, 1, 1))}
+    m = _model([helper.make_node("Conv", ["x", "wa"], ["a"]),
+                helper.make_node("Concat", ["a", "x"], ["c"], axis=1),
+                helper.make_node("Conv", ["c", "w"], ["u"], pads=[1, 1, 1, 1]),
+                helper.make_node("ReduceMean", ["c"], ["r"], axes=[1], keepdims=1),
+                helper.make_node("Add", ["u", "r"], ["y"])], inits, (1, 5, 9, 11))
+    assert graph_opt.split_concat_convs(m) == 0
+    assert [n.op_type for n in m.graph.node] == ["Conv", "Concat", "Conv", "ReduceMean", "Add"]
+    onnx.checker.check_model(m, full_check=True)
+
+
 def test_conv_transpose_output_padding_becomes_asymmetric_pads_exactly():
     w = RNG.standard_normal((4, 3, 3, 3))
     m = _model([helper.make_node("ConvTranspose", ["x", "w"], ["y"], strides=[2, 2], pads=[1, 1, 1, 1],

@@ -1,6 +1,7 @@
 """The balanced loss: each term on cases with known values."""
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -140,3 +141,19 @@ def test_gradients_flow_and_window():
     assert float(win[0, 0, 5, 5] / win[0, 0, 5, 6]) == pytest.approx(math.exp(1 / (2 * 1.5 ** 2)), rel=1e-5)
     with pytest.raises(UsageError, match="same \\(B, 1, H, W\\) shape"):
         BalancedLoss()(pred, pred[:, :, :4])
+
+
+def test_ssim_of_a_3x3_map_by_hand():
+    # a 3x3 map is one window: SSIM is the formula on the Gaussian-weighted (sigma 1.5) mean,
+    # variances and covariance of the nine values, with C1 = (0.01 L)^2 and C2 = (0.03 L)^2
+    a = np.array([[1.0, 2.0, 0.5], [3.0, 4.0, 1.0], [2.5, 0.0, 3.5]])
+    b = np.array([[2.0, 2.0, 1.0], [2.0, 6.0, 0.5], [3.0, 1.0, 2.0]])
+    L = 10.0
+    g = np.exp(-(np.arange(3) - 1.0) ** 2 / (2 * 1.5 ** 2))
+    w = np.outer(g, g) / np.outer(g, g).sum()
+    ma, mb = (w * a).sum(), (w * b).sum()
+    va, vb, cov = (w * a * a).sum() - ma ** 2, (w * b * b).sum() - mb ** 2, (w * a * b).sum() - ma * mb
+    c1, c2 = (0.01 * L) ** 2, (0.03 * L) ** 2
+    expected = (2 * ma * mb + c1) * (2 * cov + c2) / ((ma ** 2 + mb ** 2 + c1) * (va + vb + c2))
+    got = float(ssim(torch.tensor(a)[None, None], torch.tensor(b)[None, None], L))
+    assert got == pytest.approx(expected, rel=1e-12) and 0.3 < expected < 0.9

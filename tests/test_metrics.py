@@ -145,3 +145,25 @@ def test_median_scaling_runs_on_the_unclamped_prediction():
     gt = np.array([[1.0, 2.0], [3.0, 4.0]])
     m = image_metrics(4 * gt, gt, cap_m=10.0, median_scaling=True)   # 12 and 16 m are above the cap
     assert m["scale"] == pytest.approx(0.25) and m["rmse_m"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_delta_thresholds_are_1_25_powers_exactly():
+    g = np.ones(4)
+    p = np.array([1.24, 1.5624, 1.9530, 1.9532])   # just under 1.25, 1.25^2 and 1.25^3 = 1.953125; just over
+    e = compute_errors(p, g)
+    assert (e["delta1"], e["delta2"], e["delta3"]) == (0.25, 0.5, 0.75)
+
+
+def test_median_scaling_takes_the_median_of_the_prediction_clamped_at_min():
+    # predictions at or below zero count as min_m in the scale (monodepth2 clamps before the median)
+    g = np.full((1, 5), 2.0)
+    p = np.array([[-3.0, -2.0, -1.0, 4.0, 4.0]])
+    m = image_metrics(p, g, cap_m=10.0, min_m=0.5, median_scaling=True)
+    assert m["scale"] == pytest.approx(2.0 / 0.5)
+
+
+def test_eigen_crop_columns_at_other_kitti_widths():
+    # KITTI frames are 1224-1242 wide; the crop's fractions decide the last column at each width
+    cols = {w: np.flatnonzero(crop_mask((375, w), "eigen").any(axis=0)) for w in (1224, 1238, 1242)}
+    assert [(c[0], c[-1]) for c in cols.values()] == [(43, 1179), (44, 1192), (44, 1196)]
+    assert CROPS["eigen"] == (0.3324324, 0.91351351, 0.0359477, 0.96405229)

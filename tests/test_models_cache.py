@@ -20,6 +20,12 @@ def test_export_names_say_whose_weights():
     assert dataclasses.replace(card, checkpoint="my run (2).pth").export_filename == "meter_xxs_nyu_192x256_fp32_my-run-2.onnx"
     # The official name of another pair is not this pair's official checkpoint.
     assert dataclasses.replace(card, checkpoint="kitti-xxs").export_filename == "meter_xxs_nyu_192x256_fp32_kitti-xxs.onnx"
+    # the stem is the name before its first dot, cut at 40 characters
+    assert dataclasses.replace(card, checkpoint="runs/robot.v2.pt").export_filename == \
+        "meter_xxs_nyu_192x256_fp32_robot.onnx"
+    stem = "a" * 30 + "b" * 15
+    assert dataclasses.replace(card, checkpoint=stem + ".pt").export_filename == \
+        "meter_xxs_nyu_192x256_fp32_%s.onnx" % stem[:40]
 
 
 def _with_card(src, dst, **changes):
@@ -98,6 +104,7 @@ def test_bench_takes_the_export_infer_takes_without_the_checkpoint(nyu_xxs_onnx,
     notes = []
     path, label = bench.export_for_bench("xxs", "nyu", notify=notes.append)
     assert (path, label, notes) == (target, "nyu-xxs", [])
+    assert bench.export_for_bench("xxs", "nyu", weights="nyu-xxs")[0] == target   # the official name, said
     assert models.ensure_model("xxs", "nyu") == target
     # Another size or explicit other weights are not that file.
     with pytest.raises(BackendUnavailableError):

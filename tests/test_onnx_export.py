@@ -5,6 +5,7 @@ the gate, FP16, dynamic batch, baked normalization, opsets, and every bad input 
 (one-line error, nothing written).
 """
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -423,3 +424,24 @@ def test_a_profile_below_the_lowest_meter_opset_is_refused_not_sent_in_a_circle(
             export_onnx("test", random_init=True, input_size=(64, 64), profile=old, opset=opset,
                         output=tmp_path / "m.onnx")
     assert _files(tmp_path) == []
+
+
+def test_a_profile_below_the_default_opset_asks_for_an_explicit_one(tmp_path):
+    import dataclasses
+
+    from meter_edge.targets import load_profile
+
+    twelve = dataclasses.replace(load_profile("jetson-nano"), max_opset=12)
+    with pytest.raises(UsageError, match=r"^target jetson-nano parses ONNX opsets up to 12, below the 13 this graph is "
+                                         r"built for: pass --opset 11\.\.12 explicitly if you know it parses$"):
+        export_onnx("test", random_init=True, input_size=(64, 64), profile=twelve, output=tmp_path / "m.onnx")
+    assert _files(tmp_path) == []
+
+
+def test_an_existing_sidecar_is_kept_without_overwrite(tmp_path):
+    side = tmp_path / "m.json"
+    side.write_text("a card someone keeps")
+    with pytest.raises(OutputError, match=r"^%s exists: pass --overwrite to replace it, or choose another --output$"
+                                          % re.escape(str(side))):
+        export_onnx("test", random_init=True, input_size=(64, 64), output=tmp_path / "m.onnx", gate=False)
+    assert side.read_text() == "a card someone keeps" and _files(tmp_path) == ["m.json"]

@@ -310,3 +310,14 @@ def test_the_closing_line_of_a_run_where_every_input_failed_says_why(tmp_path):
     assert outcome(unwritten, unwritten, unwritten).failure() == \
         "none of the 3 inputs was written completely (see the lines above)"
     assert outcome(unwritten).failure() == "cannot write b.npy"
+
+
+def test_aspect_note_both_ways_and_at_its_factor():
+    # 1.5x either way from the model's 192x256 (4:3): wide and tall frames alike
+    assert batch.aspect_note((192, 256), (192, 256)) is None
+    assert batch.aspect_note((480, 640), (192, 256)) is None                       # same aspect
+    assert batch.aspect_note((192, 384), (192, 256)) is None                       # exactly 1.5x wider
+    assert "squeezed 1.9x" in batch.aspect_note((192, 480), (192, 256))            # 1.875x wider
+    tall = batch.aspect_note((640, 190), (192, 256))                               # a portrait frame
+    assert tall.startswith("a 640x190 input (HxW, aspect 0.30) is resized to the model's 192x256 (aspect 1.33), "
+                           "squeezed 4.5x")

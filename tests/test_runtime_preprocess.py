@@ -57,3 +57,21 @@ def test_an_8_bit_gray_image_takes_exactly_the_colour_path(tmp_path, dataset):
         np.testing.assert_array_equal(g, ref)
     assert [str(w.message) for w in seen] == [GRAYSCALE_WARNING] * 2
     assert GRAYSCALE_WARNING == "grayscale input: replicating it to 3 channels; METER was trained on colour images"
+
+
+def test_imagenet_normalization_is_mean_then_std_per_channel():
+    x = np.array([[[0.485, 0.456, 0.406], [1.0, 0.0, 0.5]]], np.float32)
+    y = normalize(x, "imagenet")
+    np.testing.assert_allclose(y[0, 0], [0.0, 0.0, 0.0], atol=1e-7)
+    np.testing.assert_allclose(y[0, 1], [(1.0 - 0.485) / 0.229, (0.0 - 0.456) / 0.224, (0.5 - 0.406) / 0.225],
+                               rtol=1e-6)
+
+
+def test_postprocess_clamps_to_the_cards_depth_range():
+    from meter_edge.runtime.postprocess import postprocess
+
+    card = official_card("xxs", "nyu")                     # cm, min 0.001 m, cap 10 m
+    raw = np.array([[-5.0, 0.0], [250.0, 5000.0]], np.float32)
+    d = postprocess(raw, card, (2, 2))
+    np.testing.assert_allclose(d, [[card.min_depth_m, card.min_depth_m], [2.5, card.depth_cap_m]], rtol=1e-6)
+    assert card.min_depth_m > 0

@@ -351,3 +351,9 @@ def test_host_cpu_names_the_model_and_the_widest_vector_extension(tmp_path):
     assert host_cpu(str(epyc)) == "AMD EPYC, AVX2"
     assert host_cpu(str(nano)) in ("CPU part 0xd07, NEON", platform.processor() + ", NEON")
     assert host_cpu(str(tmp_path / "missing")) in ("?", platform.processor())
+
+
+def test_host_cpu_prefers_sve_over_neon(tmp_path):
+    arm = tmp_path / "arm"
+    arm.write_text("processor\t: 0\nFeatures\t: fp asimd sve sve2\nCPU part\t: 0xd40\n")
+    assert host_cpu(str(arm)).endswith(", SVE")

@@ -1000,3 +1000,20 @@ def test_resume_without_stored_pairs_on_too_few_pairs_names_the_resume(tmp_path)
            "data, or start a new run with another --output" % few)
     with pytest.raises(UsageError, match="^" + re.escape(msg) + "$"):
         train(_cfg(tmp_path / "q.pt", data=str(few), epochs=2, val_fraction=None, batch_size=None, resume=True))
+
+
+def test_resume_of_a_single_pair_run_from_a_moved_folder(tmp_path):
+    # a folder holding one pair (SUN's layout) names that pair after the folder: moved and renamed,
+    # it is still the run's data (only the count is compared)
+    sun = SHARED / "data" / "rgbd" / "sun"
+    folders = []
+    for name in ("one", "elsewhere"):
+        (tmp_path / name).mkdir()
+        for f in ("rgb.jpg", "depth.png"):
+            os.symlink(str(sun / f), str(tmp_path / name / f))
+        folders.append(tmp_path / name)
+    kw = dict(format="sun", val_fraction=None, dataset_options={})
+    first = train(_cfg(tmp_path / "s.pt", data=str(folders[0]), epochs=1, batch_size=1, **kw))
+    assert load_resume_state(first.resume_path, "test")["run"]["pairs"]["count"] == 1
+    r = train(_cfg(tmp_path / "s.pt", data=str(folders[1]), epochs=2, batch_size=None, resume=True, **kw))
+    assert [h["epoch"] for h in r.history] == [2]
