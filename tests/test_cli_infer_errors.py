@@ -279,6 +279,7 @@ def test_images_whose_names_collide_after_renaming_each_keep_their_files(nyu_xxs
     assert written == ["x-2.npy", "x-2_color.png", "x-2_depth.png", "x-3.npy", "x-3_color.png", "x-3_depth.png",
                        "x.npy", "x_color.png", "x_depth.png"]
     assert d["files"] == len(written) == 9
+    assert d["notes"] == ["inputs of the same name get numbered outputs: %s writes x-3.*" % (tmp_path / "b" / "x.png")]
     # x-2 holds the third input's depth (a different image), not the second's.
     assert not np.array_equal(np.load(out / "x-2.npy"), np.load(out / "x-3.npy"))
     np.testing.assert_array_equal(np.load(out / "x.npy"), np.load(out / "x-3.npy"))

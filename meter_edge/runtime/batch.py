@@ -189,7 +189,8 @@ def check_plan(plan: InputPlan, opts: OutputOptions, max_frames: Optional[int] =
     or --frames without a video or camera; --pointcloud when every input is a stream without
     --frames (a video's point clouds are per frame). With images too, a video without --frames
     gets a note instead (see :func:`run_video`). Library callers: options that write nothing
-    per image (every kind off) are refused too."""
+    per image (every kind off) are refused too. Inputs whose outputs get a number (two a.*
+    files: a and a-2) are named in ``plan.notes``."""
     if max_frames is not None and not plan.streams:
         raise UsageError("--max-frames applies to a video or --camera input")
     if opts.frames and not plan.streams:
@@ -199,6 +200,13 @@ def check_plan(plan: InputPlan, opts: OutputOptions, max_frames: Optional[int] =
     if (plan.images or opts.frames) and not output_names("x", opts):  # (the library's options only)
         raise UsageError("nothing to write per image: OutputOptions has npy, depth_png, color, side_by_side and "
                          "pointcloud all off; turn one on")
+    renamed = [(p, stem) for p, stem in zip(plan.images, _unique_stems([p.stem for p in plan.images]))
+               if stem != p.stem]
+    renamed += [(p, stem) for p, stem in plan.stream_sources() if isinstance(p, Path) and stem != p.stem]
+    if renamed:
+        shown = ", ".join("%s writes %s.*" % (p, stem) for p, stem in renamed[:3])
+        more = " and %d more" % (len(renamed) - 3) if len(renamed) > 3 else ""
+        plan.notes.append("inputs of the same name get numbered outputs: %s%s" % (shown, more))
 
 
 def check_output_folder(plan: InputPlan, out_dir: PathLike) -> Path:
