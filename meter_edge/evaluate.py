@@ -14,7 +14,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Sequence, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -152,10 +152,12 @@ def evaluate(dataset: DepthDataset, predictor: Callable[[np.ndarray], np.ndarray
     rows = []  # type: List[Dict[str, Any]]
     scored = []  # type: List[Optional[Dict[str, float]]]
     doubt = None  # type: Optional[str]
+    first_hw = (0, 0)  # type: Tuple[int, int]
     for i in range(n):
         sample = dataset[i]
         if i == 0:
             doubt = depth_scale_doubt(sample.depth_m, dataset)
+            first_hw = sample.rgb.shape[:2]
         pred = _resize_to(np.asarray(predictor(sample.rgb), dtype=np.float32), sample.depth_m.shape)
         m = image_metrics(pred, sample.depth_m, cap_m=cap_m, min_m=min_m, crop=crop, median_scaling=median_scaling)
         scored.append(m)
@@ -188,6 +190,13 @@ def evaluate(dataset: DepthDataset, predictor: Callable[[np.ndarray], np.ndarray
         report.notes.append(dataset.eval_note)
     if doubt is not None:
         report.notes.append("%s: these figures compare against depth in the wrong unit" % doubt)
+    card = getattr(predictor, "card", None)
+    if card is not None:
+        from .runtime.batch import aspect_note
+
+        squeezed = aspect_note(first_hw, card.input_size)
+        if squeezed:
+            report.notes.append("the first frame: %s" % squeezed)
     bad = [r["nonfinite_pixels"] for r in rows if r.get("nonfinite_pixels")]
     if bad:
         report.nonfinite_pixels = int(sum(bad))

@@ -472,3 +472,12 @@ def test_nyu_raw_figures_are_noted_as_unregistered(nyu_onnx):
                                          "nyu-raw", "--model", str(nyu_onnx), "--threads", "1", "--json"]).stdout)
     assert rep["notes"] == ["nyu-raw depth is the Kinect's own frame, not registered to the colour image: pixel-wise "
                             "figures are approximate (the labelled nyu-mat data are registered)"]
+
+
+def test_eval_notes_frames_squeezed_into_the_models_aspect():
+    # ICL's 640x480 frames into the KITTI model's 192x636: said once, as infer says it per input
+    rep = evaluate_model(ICL, "icl", weights=KITTI_XXS, limit=1)
+    assert ("the first frame: a 480x640 input (HxW, aspect 1.33) is resized to the model's 192x636 (aspect 3.31), "
+            "squeezed 2.5x: its depth is less reliable; crop it to the model's aspect, or export at an --input-size "
+            "of this camera's aspect") in rep.notes
+    assert not any("squeezed" in n for n in evaluate_model(ICL, "icl", weights=NYU_XXS, limit=1).notes)
