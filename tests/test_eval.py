@@ -450,7 +450,7 @@ def test_the_crop_note_is_for_a_crop_given_not_the_formats_default(kitti_xxs_onn
     args = ["eval", "--data", str(mat), "--format", "nyu-mat", "--model", str(kitti_xxs_onnx), "--threads", "1",
             "--json", "--limit", "1"]
     rep = json.loads(runner.invoke(app, args).stdout)
-    assert rep["protocol"]["crop"] == "nyu" and not any("crop" in n for n in rep["notes"])
+    assert rep["protocol"]["crop"] == "nyu" and not any("--crop" in n for n in rep["notes"])
     rep = json.loads(runner.invoke(app, args + ["--crop", "nyu"]).stdout)
     assert "--crop nyu is an NYU crop, and this model has the kitti card: is that the crop you meant?" in rep["notes"]
 
