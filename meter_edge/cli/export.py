@@ -29,7 +29,7 @@ Examples:
 
   meter-edge export --variant xxs
 
-  meter-edge export --variant xxs --dataset kitti --fp16 --image street.jpg
+  meter-edge export --variant xxs --dataset kitti --fp16 --image meter_edge/data/sample_room.png
 
   meter-edge export --variant s --random-init --input-size 128x192 -o s.onnx --overwrite
 
