@@ -184,5 +184,5 @@ def test_infer_records_the_camera_in_the_item_and_the_ply(tmp_path):
     frames = batch.OutputOptions(npy=False, depth_png=False, color=False, pointcloud=True, ply_stride=8, frames=True)
     item = batch.run_video(est, VideoSource(video), "clip", tmp_path / "d", frames).items[0].to_dict()
     assert item["intrinsics"] == resolve_intrinsics(est.card, (160, 120)).as_dict()
-    assert item["notes"] == [default_camera_note(est.card, (160, 120))]
+    assert item["notes"] == [default_camera_note(est.card, (160, 120)), batch.aspect_note((120, 160), (64, 192))]
     assert b"size 160x120\n" in (tmp_path / "d" / "clip_frames" / "000001.ply").read_bytes()[:300]
