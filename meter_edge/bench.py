@@ -726,18 +726,19 @@ def export_for_bench(variant: str, dataset: str, *, weights: Optional[str] = Non
         else:
             label = tag = str(weights)
     say = notify or (lambda line: None)
+    out = cached_export_path(v, ds, size, tag)
+    out_dir = out.parent
+    if not out.is_file():
+        import importlib.util
+
+        if importlib.util.find_spec("torch") is None:  # refused before the random-init note: one line
+            raise BackendUnavailableError("benchmarking --variant %s exports it first, which needs torch: export on "
+                                          "a host (`meter-edge export`) and pass --model FILE.onnx here" % v)
     if random_init and weights is None and v != "test":
         say("%s is not cached: benchmarking random-init weights (speed and memory do not depend on them; "
             "`meter-edge weights fetch %s` for the official ones)" % (official_name(ds, v), official_name(ds, v)))
-    out = cached_export_path(v, ds, size, tag)
-    out_dir = out.parent
     if out.is_file():
         return out, label
-    import importlib.util
-
-    if importlib.util.find_spec("torch") is None:
-        raise BackendUnavailableError("benchmarking --variant %s exports it first, which needs torch: export on a "
-                                      "host (`meter-edge export`) and pass --model FILE.onnx here" % v)
     from .onnx_export import export_onnx
 
     from .atomic import make_cache_dir

@@ -111,3 +111,20 @@ def test_bench_takes_the_export_infer_takes_without_the_checkpoint(nyu_xxs_onnx,
         import importlib.util
         monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "torch" else object())
         bench.export_for_bench("xxs", "nyu", input_size=(128, 128))
+
+
+def test_bench_variant_without_torch_is_one_line_not_a_note_then_an_error(tmp_path, monkeypatch):
+    # xs has no cached checkpoint or export: the random-init note would precede the refusal
+    import importlib.util
+
+    import meter_edge.bench as bench
+
+    monkeypatch.setenv("METER_EDGE_HOME", str(tmp_path / "home"))
+    monkeypatch.chdir(tmp_path)
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "torch" else real(name, *a))
+    notes = []
+    with pytest.raises(BackendUnavailableError, match=r"^benchmarking --variant xs exports it first, which needs "
+                                                      r"torch: export on a host"):
+        bench.export_for_bench("xs", "nyu", notify=notes.append)
+    assert notes == []
