@@ -232,6 +232,18 @@ def test_gate_passes_on_the_export_and_fails_on_a_perturbed_graph(xxs_model, tmp
     assert min(o.max_rel for o in bad.outputs) > 20 * max(o.max_rel for o in good.outputs)
 
 
+def test_an_io_file_without_a_card_is_refused_for_inputs_of_another_size(xxs_model, tmp_path):
+    # no card to compare (written by hand, or by an older tool): the inputs' own shape is checked
+    io = tmp_path / "cardless.npz"
+    meta = {"cases": [["random seed=0", False]], "providers": [], "format": "meter-edge-io/1"}
+    np.savez(str(io), input_000=np.zeros((1, 3, 64, 64), np.float32), output_000=np.zeros((1, 1, 16, 16), np.float32),
+             meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8))
+    with pytest.raises(UsageError, match=r"^io file %s holds inputs of shape \(1, 3, 64, 64\) but %s takes 192x256: "
+                                         r"use the file saved for this model$" % (re.escape(str(io)),
+                                                                                 re.escape(str(xxs_model)))):
+        gate.check_model(xxs_model, weights=str(NYU_XXS), load_io_path=io)
+
+
 def test_check_model_reruns_the_gate_and_compares_io(xxs_model, tmp_path):
     res = gate.check_model(xxs_model, weights=str(NYU_XXS), images=[NYU_IMAGE], save_io_path=tmp_path / "h.npz")
     assert res.passed and res.compared and len(res.reports) == 1 and res.saved_io == tmp_path / "h.npz"
