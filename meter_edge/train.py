@@ -495,7 +495,8 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
     log_file = _check_log(cfg, output, resume_file)  # a resume's default: the run's log
     card, notes = _card_for(cfg, variant, fmt.reader.dataset, state, run)  # before the data: a refusal costs nothing
     data = open_dataset(cfg.data, fmt.name, **cfg.dataset_options)
-    _check_same_pairs(cfg, data, run)
+    pairs = pairs_record(data)
+    _check_same_pairs(cfg, pairs, run)
     train_idx, val_data = _split_data(cfg, data, fmt.name, card, notes)
     procs = _start_processes(cfg)
     progress = None  # type: Optional[_Progress]
@@ -506,7 +507,7 @@ def train(cfg: TrainConfig, on_step: Optional[StepCallback] = None,
             fit.net = _distribute(fit.model, procs)
         feed = _make_loader(cfg, data, train_idx, card, procs)
         ctx = _RunContext(cfg, variant, card, output, resume_file, log_file, procs, val_data,
-                          _validation_crop(cfg, val_data), notes, pairs_record(data))
+                          _validation_crop(cfg, val_data), notes, pairs)
         if procs.is_main:
             progress.log, progress.log_new, progress.log_backup = _open_log(log_file, cfg.resume)
             _log(progress.log, _start_record(ctx, len(train_idx), progress.start_epoch, fit.loss_weights))
@@ -685,14 +686,14 @@ def pairs_record(data: DepthDataset) -> Dict[str, Any]:
     return {"count": len(data), "names_sha256": hashlib.sha256(names).hexdigest()}
 
 
-def _check_same_pairs(cfg: TrainConfig, data: DepthDataset, run: Optional[Dict[str, Any]]) -> None:
-    """Refuse a resume on other pairs than the run's: the held-out split would be drawn again from
-    other data, and the stored best RMSE would no longer be comparable. The data may move (the
-    names are relative); a single pair is named after its folder, so only its count is compared."""
+def _check_same_pairs(cfg: TrainConfig, now: Dict[str, Any], run: Optional[Dict[str, Any]]) -> None:
+    """Refuse a resume on other pairs (``now``, the data's :func:`pairs_record`) than the run's: the
+    held-out split would be drawn again from other data, and the stored best RMSE would no longer
+    be comparable. The data may move (the names are relative); a single pair is named after its
+    folder, so only its count is compared."""
     stored = run.get("pairs") if run else None
     if not stored:  # a new run, or a resume file from before the pairs were stored
         return
-    now = pairs_record(data)
     where = " (%s)" % run["data"] if run.get("data") else ""
     if now["count"] != stored["count"]:
         raise UsageError("--data %s holds %d pairs, the run being resumed trained on %d%s: resume on that data, or "

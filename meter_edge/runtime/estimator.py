@@ -114,7 +114,7 @@ CARD_OPTION_FLAGS = (("input_size", "--input-size"), ("normalization", "--normal
 
 
 def _option_text(key: str, value: Any) -> str:
-    if key == "input_size":
+    if key == "input_size" and not isinstance(value, str):  # a size as given (even one refused) stays text
         return "%dx%d" % (int(value[0]), int(value[1]))
     return str(value)
 

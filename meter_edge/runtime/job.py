@@ -118,11 +118,11 @@ def _refuse_input_size_for_card(req: InferRequest) -> None:
     if req.model is None:
         return
     from .backends import read_card, read_onnx_metadata
+    from .estimator import check_options_fit_card
 
     card = read_card(read_onnx_metadata(Path(req.model).expanduser()), str(req.model))
     if card is not None:
-        raise UsageError("--input-size %s is for card-less models: %s's card says %dx%d; drop --input-size"
-                         % (req.input_size, req.model, card.input_size[0], card.input_size[1]))
+        check_options_fit_card({"input_size": req.input_size}, card, str(req.model))
 
 
 def check_request(req: InferRequest) -> Tuple[batch.InputPlan, Optional[List[str]]]:
