@@ -14,6 +14,9 @@
   (these two, :func:`fold_export_constants`, run on every export, the plain one included).
 * :func:`matmul_relu_to_gemm`: a 2-D MatMul by a constant, then Relu, as Gemm (fusable Relu).
 * :func:`schedule_before_inplace_adds`: node order only, so that residual Adds can run in place.
+* :func:`node_macs` / :func:`graph_macs`: the multiply-accumulates of a static graph per node
+  / per op type, in the "true" convention of :mod:`meter_edge.macs` (each graph's own MACs: zero taps of a rewritten kernel
+  count, and the Linears and attention products appear as Gemm / MatMul).
 * :func:`convert_to_fp16`: fp16 weights and activations with float32 graph inputs/outputs
   (Casts inserted), keeping LayerNorm's ReduceMean/Sub/Pow/Sqrt/Div chain and Softmax in fp32
   unless asked otherwise (fp16 LayerNorm after attention can overflow, jetson.md 6.3).
@@ -264,6 +267,52 @@ def _static_dims(model) -> Tuple[Dict[str, List], Dict[str, int]]:
     for t in model.graph.initializer:
         dims[t.name] = list(t.dims)
     return dims, types
+
+
+def node_macs(model) -> List[Tuple[object, int]]:
+    """(node, multiply-accumulates) for each Conv, ConvTranspose, Gemm and MatMul of ``model``
+    (static shapes), in the "true" convention of :mod:`meter_edge.macs` applied to the graph as
+    it is: Conv ``weight.numel() * H_out * W_out``, ConvTranspose ``weight.numel() * H_in *
+    W_in`` (times the batch), Gemm and MatMul ``M * K * N`` summed over the batch dims. So a plain
+    export counts what :func:`meter_edge.macs.count_macs` counts for the model, and an optimized
+    one what it runs (folded pairs fewer, zero taps and ones rows more). Raises ValueError on a
+    dynamic shape."""
+    dims, _ = _static_dims(model)
+
+    def shape(name, node):
+        d = dims.get(name)
+        if d is None or not all(_is_static(v) for v in d):
+            raise ValueError("%s: the shape of %s is not static (%s); count a graph of fixed size"
+                             % (node.op_type, name, d))
+        return d
+
+    out = []  # type: List[Tuple[object, int]]
+    for n in model.graph.node:
+        if n.op_type == "Conv":
+            w, o = shape(n.input[1], n), shape(n.output[0], n)
+            macs = int(np.prod(w)) * int(np.prod(o[2:])) * o[0]
+        elif n.op_type == "ConvTranspose":
+            w, x = shape(n.input[1], n), shape(n.input[0], n)
+            macs = int(np.prod(w)) * int(np.prod(x[2:])) * x[0]
+        elif n.op_type == "Gemm":
+            a = shape(n.input[0], n)
+            k = a[0] if _attrs(n).get("transA", 0) else a[1]
+            macs = int(np.prod(shape(n.output[0], n))) * k
+        elif n.op_type == "MatMul":
+            a = shape(n.input[0], n)
+            macs = int(np.prod(shape(n.output[0], n))) * a[-1]
+        else:
+            continue
+        out.append((n, macs))
+    return out
+
+
+def graph_macs(model) -> Dict[str, int]:
+    """:func:`node_macs` summed by op type."""
+    out = {}  # type: Dict[str, int]
+    for n, macs in node_macs(model):
+        out[n.op_type] = out.get(n.op_type, 0) + macs
+    return out
 
 
 def _is_static(d) -> bool:

@@ -636,3 +636,47 @@ def test_fp16_keeps_layernorm_and_softmax_in_fp32_unless_told(exported):
         y = ort.InferenceSession(str(exported[kind].path), providers=["CPUExecutionProvider"]).run(None, {"image": x})[0]
         assert y.dtype == np.float32 and y.shape == y32.shape
         assert float(np.abs(y - y32).max()) < 3.0                  # within the fp16 default atol
+
+
+def test_graph_macs_of_a_plain_export_is_the_models_true_count(exported):
+    from meter_edge import create_model
+    from meter_edge.macs import count_macs
+
+    plain = graph_opt.graph_macs(onnx.load(str(exported["plain"].path)))
+    assert sum(plain.values()) == count_macs(create_model("xxs"), (64, 64)).macs    # to the MAC
+    assert set(plain) == {"Conv", "ConvTranspose", "MatMul"}                       # the plain Linears are MatMuls
+    opt = graph_opt.graph_macs(onnx.load(str(exported["optimized"].path)))
+    assert opt["Gemm"] > 0 and opt["Conv"] != plain["Conv"]
+
+
+def test_node_macs_counts_each_op_by_hand():
+    """A 3x3 conv (4 -> 6, 9x11) and its 1x1 (6 -> 2), a strided ConvTranspose, a transA Gemm and
+    a batched MatMul, each checked against M*K*N by hand, and the fold's count after it."""
+    w3, w1 = RNG.standard_normal((6, 4, 3, 3)), RNG.standard_normal((2, 6, 1, 1))
+    wt = RNG.standard_normal((2, 3, 2, 2))                       # ConvTranspose: (in, out, kh, kw)
+    g_b, mm_b = RNG.standard_normal((6, 5)), RNG.standard_normal((3, 11, 7))
+    nodes = [helper.make_node("Conv", ["x", "w3"], ["a"], pads=[1, 1, 1, 1]),
+             helper.make_node("Conv", ["a", "w1"], ["b"]),                                    # (1, 2, 9, 11)
+             helper.make_node("ConvTranspose", ["b", "wt"], ["t"], strides=[2, 2]),            # (1, 3, 18, 22)
+             helper.make_node("Reshape", ["t", "s1"], ["t2"]),                                 # (6, 198)
+             helper.make_node("Gemm", ["t2", "gb"], ["g"], transA=1),                          # (198, 6) @ (6, 5)
+             helper.make_node("Reshape", ["g", "s2"], ["g3"]),                                 # (3, 66, 5)
+             helper.make_node("Transpose", ["g3"], ["g4"], perm=[0, 2, 1]),                    # (3, 5, 66)
+             helper.make_node("Slice", ["g4", "st", "en", "ax"], ["g5"]),                      # (3, 5, 11)
+             helper.make_node("MatMul", ["g5", "mmb"], ["y"])]                                 # (3, 5, 7)
+    inits = {"w3": w3, "w1": w1, "wt": wt, "gb": g_b, "mmb": mm_b}
+    m = _model(nodes, inits, (3, 5, 7))
+    m.graph.initializer.extend([numpy_helper.from_array(np.array(v, np.int64), k) for k, v in
+                                (("s1", [6, 198]), ("s2", [3, 66, 5]), ("st", [0]), ("en", [11]), ("ax", [2]))])
+    counted = [(n.op_type, macs) for n, macs in graph_opt.node_macs(m)]
+    hw = 9 * 11
+    assert counted == [("Conv", 6 * 4 * 9 * hw), ("Conv", 2 * 6 * hw), ("ConvTranspose", 2 * 3 * 4 * hw),
+                       ("Gemm", 198 * 6 * 5), ("MatMul", 3 * 5 * 11 * 7)]
+    assert graph_opt.graph_macs(m)["Conv"] == 6 * 4 * 9 * hw + 2 * 6 * hw
+    assert graph_opt.fold_conv_pairs(m) == 1
+    assert graph_opt.graph_macs(m)["Conv"] == 2 * 4 * 9 * hw                   # one 3x3 conv 4 -> 2
+
+
+def test_graph_macs_refuses_a_dynamic_graph(exported):
+    with pytest.raises(ValueError, match="not static"):
+        graph_opt.graph_macs(onnx.load(str(exported["dynamic"].path)))
