@@ -773,7 +773,8 @@ def model_facts(card, path: Optional[Path], variant: Optional[str], dataset: Opt
 
     With ``count`` and torch installed, parameters and MACs are counted with meter_edge.macs (a
     forward pass: torch is imported). Otherwise nothing imports torch: parameters come from the
-    variant table and MACs from the paper's table at the paper's input size, else None.
+    variant table, MACs from the card (counted at export; older cards have none), and the
+    paper-convention MACs from the paper's table at the paper's input size, else None.
     ``macs_source`` says which.
     """
     out = card.summary(path) if card is not None else _summary_without_card(path)
@@ -801,12 +802,18 @@ def model_facts(card, path: Optional[Path], variant: Optional[str], dataset: Opt
 
     if variant in VARIANTS:
         out["params"] = VARIANTS[variant].params
+    paper = None
     if dataset and _is_paper_size(dataset, size):
         from .paper import PAPER_MACS_G
 
-        if variant in PAPER_MACS_G.get(dataset, {}):
-            why = "not counted for an ONNX file" if torch_here else "torch not installed"
-            out.update(macs_paper_g=PAPER_MACS_G[dataset][variant], macs_source="paper table (%s)" % why)
+        paper = PAPER_MACS_G.get(dataset, {}).get(variant)
+    carded = card is not None and card.macs is not None and tuple(card.input_size) == tuple(size)
+    if carded:
+        out.update(macs_g=card.macs / 1e9, macs_paper_g=paper,
+                   macs_source="model card (counted at export)" + ("" if paper is None else "; paper convention: paper table"))
+    elif paper is not None:
+        why = "not counted for an ONNX file" if torch_here else "torch not installed"
+        out.update(macs_paper_g=paper, macs_source="paper table (%s)" % why)
     return out
 
 

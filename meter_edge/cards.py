@@ -87,7 +87,7 @@ class ModelCard:
 
     input_size is (H, W); channel_order is the order the network expects ("rgb");
     output_unit is what the raw output means (``UNITS``); depth_cap_m clamps predictions.
-    Export-time fields (opset, checkpoint_sha256) are None before export; precision is "fp32"
+    Export-time fields (opset, checkpoint_sha256, macs) are None before export; precision is "fp32"
     until an fp16 export says otherwise. checkpoint None and random_init_seed set: untrained
     weights from :func:`onnx_export.random_init_weights` with that seed.
     """
@@ -108,6 +108,9 @@ class ModelCard:
     normalization_in_graph: bool = False
     meter_edge_version: str = field(default=__version__)
     random_init_seed: Optional[int] = None  # a --random-init export's seed: `check` rebuilds its weights
+    # the model's multiply-accumulates per image at input_size (true count, meter_edge.macs),
+    # counted at export, so that `bench --model` can show them without torch; None before export
+    macs: Optional[int] = None
 
     def __post_init__(self):
         _validate(self)

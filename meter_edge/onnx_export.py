@@ -385,6 +385,9 @@ def export_onnx(variant: str, *, dataset: Optional[str] = None, weights: Any = N
     model = create_model(v, weights=ckpt_path)
     if ckpt_path is None:
         random_init_weights(model, seed)
+    from .macs import count_macs
+
+    card = dataclasses.replace(card, macs=count_macs(model, size).macs)
     reference = reference_module(model, card)
     done = False
     if make_folder is not None:

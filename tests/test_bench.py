@@ -42,8 +42,14 @@ def test_host_emulation_report(tiny_model):
     assert r.paper_fps is None  # no paper figure for the test variant at 64x64
     m = r.model
     assert m["variant"] == "test" and m["bytes"] == Path(tiny_model).stat().st_size
-    # an ONNX file is benched without torch: the test variant at 64x64 is in no table, so no guess
-    assert m["params"] is None and m["macs_g"] is None and m["macs_source"] is None
+    # an ONNX file is benched without torch: the test variant at 64x64 is in no table, so its
+    # parameters are unknown; the MACs are the count the export wrote into the card
+    from meter_edge import create_model
+    from meter_edge.macs import count_macs
+
+    assert m["params"] is None and m["macs_paper_g"] is None
+    assert m["macs_g"] == count_macs(create_model("test"), (64, 64)).macs / 1e9
+    assert m["macs_source"] == "model card (counted at export)"
     assert m["precision"] == "fp32" and m["dataset"] == "nyu"
     assert r.trtexec.startswith("/usr/src/tensorrt/bin/trtexec --onnx=") and "--workspace=525" in r.trtexec
     # The trtexec line is the board's run: fp16 (the profile's default), though this emulation runs fp32.
@@ -292,6 +298,21 @@ def test_model_facts_of_an_onnx_file_come_from_the_tables():
     assert f["macs_source"].startswith("paper table")
     off = model_facts(card, None, None, None, (128, 160), None)      # off the paper's size: no MAC figure
     assert off["params"] == 713_464 and off["macs_paper_g"] is None and off["macs_source"] is None
+
+
+def test_model_facts_take_the_macs_an_export_wrote_into_the_card():
+    from meter_edge.bench import model_facts
+    from meter_edge.cards import official_card
+
+    card = official_card("xxs", "kitti").with_overrides(macs=463_000_000, opset=13)
+    f = model_facts(card, None, None, None, (192, 636), None)       # count=False: still no torch
+    assert f["macs_g"] == 0.463 and f["macs_paper_g"] == 0.464
+    assert f["macs_source"] == "model card (counted at export); paper convention: paper table"
+    small = card.with_overrides(input_size=(128, 192), macs=200_000_000)
+    f = model_facts(small, None, None, None, (128, 192), None)      # off the paper's size: the card's count alone
+    assert f["macs_g"] == 0.2 and f["macs_paper_g"] is None and f["macs_source"] == "model card (counted at export)"
+    f = model_facts(card, None, None, None, (128, 192), None)       # a card counted at another size is not used
+    assert f["macs_g"] is None and f["macs_source"] is None
 
 
 def test_model_facts_start_from_the_cards_summary_and_random_init_is_no_checkpoint(tmp_path):

@@ -296,8 +296,10 @@ def test_bench_of_an_onnx_file_imports_no_torch(tiny_model):
     assert out.returncode == 0, out.stderr
     d = json.loads(out.stdout.strip().splitlines()[-1])
     assert d["torch"] == [] and d["torch_in_process"] is False
-    # the test variant at 64x64: in no table, so not guessed
-    assert d["model"]["variant"] == "test" and d["model"]["params"] is None and d["model"]["macs_g"] is None
+    # the test variant at 64x64: in no table, so its parameters are not guessed; its MACs are
+    # the count the export wrote into the card (read without torch)
+    assert d["model"]["variant"] == "test" and d["model"]["params"] is None
+    assert d["model"]["macs_g"] == pytest.approx(2_172_736 / 1e9) and d["model"]["macs_source"].startswith("model card")
 
 
 def test_bench_does_not_compare_host_fps_with_the_papers(tmp_path, monkeypatch):

@@ -46,6 +46,10 @@ def test_test_variant_exports_with_card_in_metadata_and_sidecar(test_export):
     assert (card.variant, card.dataset, card.input_size, card.opset, card.precision) == ("test", "nyu", (64, 64), 13, "fp32")
     assert card.checkpoint is None and card.checkpoint_sha256 is None
     assert card.normalization == "standardize" and card.output_unit == "cm"
+    from meter_edge import create_model
+    from meter_edge.macs import count_macs
+
+    assert card.macs == count_macs(create_model("test"), (64, 64)).macs
     # the same card three ways: onnx metadata_props, onnxruntime's custom_metadata_map, the sidecar
     m = onnx.load(str(r.path))
     onnx.checker.check_model(m, full_check=True)
@@ -74,6 +78,8 @@ def test_official_xxs_exports_pass_the_gate_with_provenance(tmp_path, dataset, c
     assert r.card.checkpoint == "%s-xxs" % dataset
     assert r.card.checkpoint_sha256 == CHECKPOINTS[name]["sha256"]
     assert r.card.input_size == size and r.card.output_unit == ("cm" if dataset == "nyu" else "dm")
+    # the true MAC count at the export's size, for `bench --model` without torch (info's figures)
+    assert r.card.macs == {"nyu": 222_916_608, "kitti": 594_180_096}[dataset]
     assert r.gate.passed and [o.case for o in r.gate.outputs] == ["random seed=0", image.name]
     assert all(o.shape == (1, 1) + out_hw for o in r.gate.outputs)
     assert max(o.max_abs for o in r.gate.outputs) < 2e-3 and max(o.max_rel for o in r.gate.outputs) < 1e-5

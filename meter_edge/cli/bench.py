@@ -28,7 +28,7 @@ Examples:
 
   meter-edge bench --profile jetson-nano --model m.onnx --memory-budget-mb 150 --output bench.json
 
-With --model, parameters come from the variant table and MACs from the paper's table (at the paper's input size; else `meter-edge info` counts them), so benchmarking an ONNX file never imports torch. The precision shown is what the backend computes at, plus the model card's when they differ.
+With --model, parameters come from the variant table and MACs from the model card (counted at export; the paper-convention figure from the paper's table at the paper's input size; a file without them: `meter-edge info` counts them), so benchmarking an ONNX file never imports torch. The precision shown is what the backend computes at, plus the model card's when they differ.
 """
 
 
@@ -109,7 +109,9 @@ def _print_human(r: "b.BenchReport", output: Optional[Path]) -> None:
         used, r.memory_budget_mb, "within budget" if r.within_budget else "OVER BUDGET"))
     size = "%.2f MB" % (m["bytes"] / 1e6) if m.get("bytes") else "-"
     params = format(m["params"], ",") if m.get("params") else "-"
-    macs = ("%.3f G (paper convention %.3f G)" % (m["macs_g"], m["macs_paper_g"]) if m.get("macs_g") else
+    macs = ("%.3f G (paper convention %.3f G)" % (m["macs_g"], m["macs_paper_g"])
+            if m.get("macs_g") and m.get("macs_paper_g") else
+            "%.3f G" % m["macs_g"] if m.get("macs_g") else
             "%.3f G (paper)" % m["macs_paper_g"] if m.get("macs_paper_g") else
             "- (`meter-edge info --variant %s --input-size %s` counts them)" % (
                 m["variant"], "x".join(str(v) for v in m["input_size"]))
