@@ -606,6 +606,7 @@ class NYUCSVDataset(DepthDataset):
         if not path.is_file():
             raise DataError("CSV list %s does not exist" % path)
         self.csv_path = path
+        self._lineno = {}  # type: Dict[Tuple[Path, Path], int]  # pair -> its line, for load errors
         bases = (path.parent, path.parent.parent)
         for lineno, row in enumerate(csv.reader(read_text_lines(path, "CSV list")), 1):
             if not row or not "".join(row).strip():
@@ -615,11 +616,21 @@ class NYUCSVDataset(DepthDataset):
             rgb_rel, depth_rel = row[0].strip(), row[1].strip()
             base = next((b for b in bases if (b / rgb_rel).is_file()), bases[0])
             self.pairs.append((base / rgb_rel, base / depth_rel))
+            self._lineno[self.pairs[-1]] = lineno
             self.names.append(Path(rgb_rel).with_suffix("").as_posix())
         if not self.pairs:
             raise _no_pairs(path, "lines of 'rgb_path,depth_path'")
 
     def load_pair(self, pair):
+        try:
+            return self._load_pair(pair)
+        except DataError as exc:  # name the list line too: the fix is in the list or beside it
+            line = self._lineno.get(pair)
+            if line is None:
+                raise
+            raise DataError("%s (%s line %d)" % (exc, self.csv_path.name, line)) from None
+
+    def _load_pair(self, pair):
         rgb_path, depth_path = pair
         raw = read_depth_raw(depth_path)
         if raw.dtype == np.uint8:

@@ -210,6 +210,13 @@ def test_nyu_csv_densedepth_layout(tmp_path):
     (data / "broken.csv").write_text("only_one_column.jpg\n")
     with pytest.raises(DataError, match="broken.csv line 1 is not 'rgb,depth'"):
         open_dataset(data / "broken.csv", "nyu-csv")
+    # a pair whose file is missing: the file and the list line that names it (line 3: after a blank)
+    (data / "gaps.csv").write_text("data/nyu2_test/00000_colors.png,data/nyu2_test/00000_depth.png\n\n"
+                                   "data/nyu2_test/00000_colors.png,data/nyu2_test/00001_depth.png\n")
+    gaps = open_dataset(data / "gaps.csv", "nyu-csv")
+    assert gaps[0].depth_m[0, 0] == pytest.approx(3.21)
+    with pytest.raises(DataError, match=r"^depth map .*00001_depth.png does not exist \(gaps.csv line 3\)$"):
+        gaps[1]
 
 
 def test_kitti_both_list_styles(tmp_path):
