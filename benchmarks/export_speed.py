@@ -56,6 +56,20 @@ def result_name(variant: str, size, threads: int, counts=HEADLINE_COUNTS) -> str
     return "export_speed%s.json" % "".join("_" + x for x in parts)
 
 
+def export_both(variant: str, size, prefix: str = "meter_speed_"):
+    """(plain export, optimized export, checkpoint path or None) of ``variant`` at ``size`` into a
+    fresh temporary folder: the official NYU checkpoint from ../shared/weights where it is there,
+    else export_onnx's seeded random init (the same weights in both)."""
+    from meter_edge.onnx_export import export_onnx
+
+    weights = SHARED / "weights" / ("build_model_best_nyu_%s" % variant)
+    kw = dict(weights=str(weights)) if weights.is_file() else dict(random_init=True)
+    tmp = Path(tempfile.mkdtemp(prefix=prefix))
+    plain = export_onnx(variant, input_size=size, optimize=False, output=tmp / "plain.onnx", **kw)
+    fast = export_onnx(variant, input_size=size, optimize=True, output=tmp / "fast.onnx", **kw)
+    return plain, fast, (weights if "weights" in kw else None)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variant", default="xxs")
@@ -76,16 +90,12 @@ def main(argv=None) -> int:
 
     load_before = round(os.getloadavg()[0], 2)
 
-    from meter_edge.onnx_export import export_onnx
     from meter_edge.sizes import parse_input_size
     from meter_edge.targets import available_cores, host_cpu
 
     size = parse_input_size(args.input_size)
-    weights = SHARED / "weights" / ("build_model_best_nyu_%s" % args.variant)
-    kw = dict(weights=str(weights)) if weights.is_file() else dict(random_init=True)
-    tmp = Path(tempfile.mkdtemp(prefix="meter_speed_"))
-    plain = export_onnx(args.variant, input_size=size, optimize=False, output=tmp / "plain.onnx", **kw)
-    fast = export_onnx(args.variant, input_size=size, optimize=True, output=tmp / "fast.onnx", **kw)
+    plain, fast, weights = export_both(args.variant, size)
+    tmp = fast.path.parent
 
     def session(path):
         so = ort.SessionOptions()
@@ -106,8 +116,8 @@ def main(argv=None) -> int:
     from meter_edge.model import create_model
     from meter_edge.onnx_export import random_init_weights, torch_export
 
-    model = create_model(args.variant, weights=str(weights) if "weights" in kw else None)
-    if "weights" not in kw:
+    model = create_model(args.variant, weights=str(weights) if weights else None)
+    if weights is None:
         random_init_weights(model, fast.card.random_init_seed)
     model.eval()
     paths = {"plain": plain.path, "optimized": fast.path}
@@ -162,7 +172,7 @@ def main(argv=None) -> int:
     out = {
         "what": "METER-%s %dx%d, onnxruntime CPU provider, plain torch.onnx.export vs export_onnx(optimize=True)"
                 % (args.variant, size[0], size[1]),
-        "weights": weights.name if "weights" in kw else "random init",
+        "weights": weights.name if weights else "random init",
         "threads": args.threads, "rounds": args.rounds, "runs_per_round": args.runs,
         "sessions_per_graph": args.sessions,
         "results": res, "speedup": paired["optimized"], "speedups_paired_rounds": paired,

@@ -40,7 +40,6 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-SHARED = HERE.parent.parent / "shared"
 
 
 def _largest(model, keep):
@@ -202,17 +201,16 @@ def main(argv=None) -> int:
     import onnxruntime as ort
 
     from meter_edge.graph_opt import graph_macs
-    from meter_edge.onnx_export import export_onnx
     from meter_edge.sizes import parse_input_size
     from meter_edge.targets import available_cores, host_cpu
 
+    sys.path.insert(0, str(HERE))                     # the sibling benchmark, also when loaded by a test
+    from export_speed import export_both
+
     load_before = round(os.getloadavg()[0], 2)
     size = parse_input_size(args.input_size)
-    weights = SHARED / "weights" / ("build_model_best_nyu_%s" % args.variant)
-    kw = dict(weights=str(weights)) if weights.is_file() else dict(random_init=True)
-    tmp = Path(tempfile.mkdtemp(prefix="meter_floor_"))
-    paths = {"plain": export_onnx(args.variant, input_size=size, optimize=False, output=tmp / "plain.onnx", **kw).path,
-             "optimized": export_onnx(args.variant, input_size=size, optimize=True, output=tmp / "fast.onnx", **kw).path}
+    plain, fast, weights = export_both(args.variant, size, prefix="meter_floor_")
+    paths = {"plain": plain.path, "optimized": fast.path}
     models = {k: onnx.load(str(p)) for k, p in paths.items()}
     macs = {k: graph_macs(m) for k, m in models.items()}
     conv_bytes, conv_shape, conv_macs = conv_chain(models["optimized"], args.chain)
@@ -259,7 +257,7 @@ def main(argv=None) -> int:
     out = {
         "what": "METER-%s %dx%d: MACs of the plain and optimized exports, this core's best conv and Gemm rates, "
                 "and the time of the MAC work alone at those rates" % (args.variant, size[0], size[1]),
-        "weights": weights.name if "weights" in kw else "random init",
+        "weights": weights.name if weights else "random init",
         "rounds": args.rounds, "runs_per_round": args.runs,
         "macs": {k: dict(v, total=sum(v.values())) for k, v in macs.items()},
         "conv_chain": {"input": list(conv_shape), "length": args.chain, "macs": conv_macs,

@@ -130,3 +130,13 @@ def cardless_copy(model_path, dst):
     del m.metadata_props[:]
     onnx.save(m, str(dst))
     return dst
+
+
+def load_benchmark(name: str):
+    """benchmarks/<name>.py as a module (the scripts are not a package), for tests of their logic."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, str(REPO / "benchmarks" / ("%s.py" % name)))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

@@ -1,21 +1,18 @@
 """benchmarks/export_speed.py: where a run writes, and that every graph it times is the same
 function (the same weights and export pipeline). Tiny settings only; never the benchmark itself."""
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
+from conftest import load_benchmark
+
 REPO = Path(__file__).resolve().parents[1]
-SCRIPT = REPO / "benchmarks" / "export_speed.py"
 
 
 @pytest.fixture(scope="module")
 def export_speed():
-    spec = importlib.util.spec_from_file_location("export_speed", str(SCRIPT))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("export_speed")
 
 
 def test_only_the_headline_run_writes_the_headline_file(export_speed):

@@ -1,21 +1,18 @@
 """benchmarks/mac_floor.py: its MAC counts, the chains it times and the floor arithmetic. Tiny
 settings only; never the benchmark itself."""
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
+from conftest import load_benchmark
+
 REPO = Path(__file__).resolve().parents[1]
-SCRIPT = REPO / "benchmarks" / "mac_floor.py"
 
 
 @pytest.fixture(scope="module")
 def mac_floor():
-    spec = importlib.util.spec_from_file_location("mac_floor", str(SCRIPT))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("mac_floor")
 
 
 def test_a_tiny_run_counts_the_models_macs_and_the_floor(mac_floor, tmp_path, one_torch_thread):
