@@ -35,6 +35,13 @@ def _isolated_home(tmp_path_factory, monkeypatch):
     return home
 
 
+@pytest.fixture(autouse=True)
+def _empty_working_folder(tmp_path_factory, monkeypatch):
+    """Every test runs in its own empty working folder: a developer's ./export/ (from the README's
+    demo) is never picked up as the default model, and nothing is written into the checkout."""
+    monkeypatch.chdir(tmp_path_factory.mktemp("cwd"))
+
+
 @pytest.fixture(scope="module")
 def one_torch_thread():
     """Tiny models on a shared 2-core machine: one intra-op thread is as fast alone and does not
