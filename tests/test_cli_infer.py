@@ -355,6 +355,22 @@ def test_a_folder_in_place_of_an_output_file_is_refused_even_with_overwrite(nyu_
         % (out / "clip_frames")]
 
 
+def test_an_output_that_is_an_input_is_refused_even_with_overwrite(nyu_xxs_onnx, tmp_path):
+    # a.png's colour map is a_color.png, which is the other input here: --overwrite would destroy it
+    import shutil
+
+    shutil.copy(IMG1, tmp_path / "a.png")
+    shutil.copy(IMG1, tmp_path / "a_color.png")
+    before = (tmp_path / "a_color.png").read_bytes()
+    for extra in ((), ("--overwrite",)):
+        r = infer(tmp_path / "a.png", tmp_path / "a_color.png", "--model", nyu_xxs_onnx, "-o", tmp_path, *extra)
+        assert r.exit_code == 2 and r.stderr.strip().splitlines() == [
+            "error: %s is an input, and the output a_color.png of %s would replace it: choose another --output-dir"
+            % (tmp_path / "a_color.png", tmp_path / "a.png")]
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "a_color.png"]
+        assert (tmp_path / "a_color.png").read_bytes() == before
+
+
 def test_overwrite_removes_the_frames_of_a_longer_run_and_nothing_else(nyu_xxs_onnx, tmp_path):
     video = make_video(tmp_path / "clip.avi", size=(64, 48))
     out = tmp_path / "out"

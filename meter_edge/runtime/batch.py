@@ -230,7 +230,19 @@ def check_output_folder(plan: InputPlan, out_dir: PathLike) -> Path:
 
 def plan_outputs(plan: InputPlan, out_dir: Path, opts: OutputOptions) -> None:
     """Refuse, before any work, outputs of the whole run that exist (unless ``opts.overwrite``):
-    every image's files and every stream's videos and frame folder. OutputError."""
+    every image's files and every stream's videos and frame folder; and, even with
+    ``opts.overwrite``, an output that is one of the run's inputs (a.png's colour map
+    a_color.png when a_color.png is an input too). OutputError."""
+    made = list(zip(plan.images, _image_output_paths(plan.images, out_dir, opts)))
+    made += [(source, _video_output_paths(stem, out_dir, opts)) for source, stem in plan.stream_sources()]
+    inputs = {os.path.realpath(str(p)): p for p in plan.images}
+    inputs.update((os.path.realpath(str(p)), p) for p, _ in plan.stream_sources() if isinstance(p, Path))
+    for source, outputs in made:  # first: --overwrite is no way out of this one
+        for out in outputs.values():
+            hit = inputs.get(os.path.realpath(str(out)))
+            if hit is not None:
+                raise OutputError("%s is an input, and the output %s of %s would replace it: choose another "
+                                  "--output-dir" % (hit, out.name, source))
     plan_image_outputs(plan.images, out_dir, opts)
     for source, stem in plan.stream_sources():
         plan_video_outputs(stem, out_dir, opts, source)
@@ -306,22 +318,31 @@ def _refuse_long_names(source: Any, paths: Sequence[Path], out_dir: Path) -> Non
 def plan_image_outputs(images: Sequence[Path], out_dir: Path, opts: OutputOptions) -> List[Dict[str, Path]]:
     """Output paths per image (same order); OutputError if any exists and not ``opts.overwrite``,
     or if a name is too long for the folder's filesystem."""
-    stems = _unique_stems([p.stem for p in images])
-    plans = [{k: out_dir / v for k, v in output_names(stem, opts).items()} for stem in stems]
+    plans = _image_output_paths(images, out_dir, opts)
     for image, plan in zip(images, plans):
         _refuse_long_names(image, list(plan.values()), out_dir)
     _refuse_existing([p for plan in plans for p in plan.values()], opts.overwrite)
     return plans
 
 
-def plan_video_outputs(stem: str, out_dir: Path, opts: OutputOptions, source: Any = None) -> Dict[str, Path]:
-    """The output video(s) and, with ``opts.frames``, the per-frame folder of a video or camera
-    (``source``, named in errors: the video's path; default ``stem``)."""
+def _image_output_paths(images: Sequence[Path], out_dir: Path, opts: OutputOptions) -> List[Dict[str, Path]]:
+    return [{k: out_dir / v for k, v in output_names(stem, opts).items()}
+            for stem in _unique_stems([p.stem for p in images])]
+
+
+def _video_output_paths(stem: str, out_dir: Path, opts: OutputOptions) -> Dict[str, Path]:
     plan = {"color_video": out_dir / ("%s_color.avi" % stem)}
     if opts.side_by_side:
         plan["side_by_side_video"] = out_dir / ("%s_side.avi" % stem)
     if opts.frames:
         plan["frames_dir"] = out_dir / ("%s_frames" % stem)
+    return plan
+
+
+def plan_video_outputs(stem: str, out_dir: Path, opts: OutputOptions, source: Any = None) -> Dict[str, Path]:
+    """The output video(s) and, with ``opts.frames``, the per-frame folder of a video or camera
+    (``source``, named in errors: the video's path; default ``stem``)."""
+    plan = _video_output_paths(stem, out_dir, opts)
     _refuse_long_names(source if source is not None else stem, list(plan.values()), out_dir)
     _refuse_existing([p for k, p in plan.items() if k != "frames_dir"], opts.overwrite, plan.get("frames_dir"))
     return plan
