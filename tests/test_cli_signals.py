@@ -1,7 +1,9 @@
 """SIGTERM (`docker stop`, `timeout`, systemd) is handled like Ctrl-C by the console script:
 work in progress is closed or removed, nothing hidden is left behind, exit status 130."""
 import http.server
+import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -107,3 +109,31 @@ def test_sigterm_during_a_video_keeps_what_was_written(nyu_xxs_onnx, tmp_path):
     while cap.read()[0]:
         n += 1
     assert 0 < n < 3000                                         # a playable, shorter video
+
+
+@pytest.mark.parametrize("as_json", [False, True])
+def test_an_interrupted_folder_run_counts_the_inputs_it_was_given(nyu_xxs_onnx, tmp_path, as_json):
+    """The summary (and --json's count) says N of the 300 inputs, as the error line does, not N of
+    those started."""
+    src = tmp_path / "many"
+    src.mkdir()
+    small = cv2.resize(cv2.imread(str(sorted(NYU_TEST.glob("*.png"))[0])), (64, 48), interpolation=cv2.INTER_AREA)
+    for i in range(300):
+        cv2.imwrite(str(src / ("%03d.png" % i)), small)
+    out = tmp_path / "out"
+    proc = _start(["infer", str(src), "--model", str(nyu_xxs_onnx), "-o", str(out), "--threads", "1"]
+                  + (["--json"] if as_json else []))
+    _wait_for(lambda: out.is_dir() and len(list(out.glob("*.npy"))) >= 3, proc)
+    proc.send_signal(signal.SIGTERM)
+    stdout, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    m = re.fullmatch(r"error: interrupted after (\d+) of 300 inputs: every file written is complete, the rest "
+                     r"was not started", err.strip().splitlines()[-1])
+    assert m, err
+    started = int(m.group(1))
+    assert 3 <= started < 300
+    if as_json:
+        d = json.loads(stdout)
+        assert d["count"] == 300 and d["ok"] + d["failed"] == started and d["interrupted"] is True
+    else:
+        assert re.match(r"wrote %d of 300 inputs, %d images, " % (started, started), stdout.strip().splitlines()[-1])

@@ -121,7 +121,7 @@ def register(app: typer.Typer) -> None:
         if as_json:
             c.print_json(outcome.to_dict())
         else:
-            _print_summary(outcome.report)
+            _print_summary(outcome.report, outcome.count)
         if outcome.failure():
             raise c.fail(outcome.failure(), outcome.exit_code)
         if outcome.exit_code:
@@ -166,13 +166,15 @@ class _Bar:
             self._progress.__exit__(*exc)
 
 
-def _print_summary(report: Any) -> None:
+def _print_summary(report: Any, planned: int) -> None:
+    """The run's last stdout line; ``planned``: the inputs of the run (more than were started when
+    it was interrupted)."""
     s = report.stream
     files = report.files
     failed = " (%d failed)" % report.failed_count if report.failed_count else ""
     what = "frames" if any(it.frames for it in report.items) else "images"
     mean = s.mean_ms()
     typer.echo("wrote %d of %d inputs%s, %d %s, %d files to %s in %.2f s: %.1f %s/s (inference %.1f ms mean)%s" % (
-        report.ok_count, len(report.items), failed, s.frames, what, files, report.output_dir, s.seconds, s.fps, what,
+        report.ok_count, planned, failed, s.frames, what, files, report.output_dir, s.seconds, s.fps, what,
         mean.get("inference", 0.0), ", interrupted" if s.interrupted else ""))
     sys.stdout.flush()

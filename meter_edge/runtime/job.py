@@ -89,7 +89,8 @@ class InferOutcome:
     def to_dict(self) -> Dict[str, Any]:
         d = self.report.to_dict()
         note = getattr(self.estimator.runner, "provider_note", None)
-        d.update({"model": self.estimator.card.summary(self.estimator.model_path), "providers": self.estimator.providers,
+        d.update({"count": self.count,  # the inputs planned: an interrupted run started fewer (ok + failed)
+                  "model": self.estimator.card.summary(self.estimator.model_path), "providers": self.estimator.providers,
                   "notes": ([note] if note else []) + list(self.notes), "card": self.estimator.card.to_dict(),
                   "exit_code": self.exit_code})
         return d
