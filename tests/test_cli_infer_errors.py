@@ -364,7 +364,7 @@ def test_a_truncated_video_is_run_and_noted(nyu_xxs_onnx, tmp_path):
     video = make_video(tmp_path / "clip.avi", n=10)
     out = tmp_path / "out"
     r = infer(video, "--model", nyu_xxs_onnx, "-o", out, "--json")
-    assert r.exit_code == 0 and "notes" not in json.loads(r.stdout)["items"][0]       # a whole video: no note
+    assert r.exit_code == 0 and json.loads(r.stdout)["items"][0]["notes"] == []      # a whole video: no note
     data = video.read_bytes()
     cut = tmp_path / "cut.avi"
     cut.write_bytes(data[: len(data) * 6 // 10])      # the header still says 10 frames
@@ -383,7 +383,7 @@ def test_a_truncated_video_is_run_and_noted(nyu_xxs_onnx, tmp_path):
     r = infer(cut, "--model", nyu_xxs_onnx, "-o", tmp_path / "o3")
     assert "note: %s: %s" % (cut, note) in r.stderr
     r = infer(video, "--model", nyu_xxs_onnx, "-o", tmp_path / "o4", "--max-frames", "4", "--json")
-    assert "notes" not in json.loads(r.stdout)["items"][0]                             # shortened on purpose
+    assert json.loads(r.stdout)["items"][0]["notes"] == []                            # shortened on purpose
 
 
 # A real full disk without root: a file-size limit (RLIMIT_FSIZE, SIGXFSZ ignored) makes writes past it fail,

@@ -174,8 +174,9 @@ def test_infer_records_the_camera_in_the_item_and_the_ply(tmp_path):
     own = batch.OutputOptions(npy=False, depth_png=False, color=False, pointcloud=True, ply_stride=8, fx=400.0)
     item = batch.run_images(est, [STREET], tmp_path / "b", own).items[0].to_dict()
     assert item["intrinsics"] == {"fx": 400.0, "fy": 400.0, "cx": 312.8799, "cy": 108.1352}
-    assert "notes" not in item
-    assert "intrinsics" not in batch.run_images(est, [STREET], tmp_path / "c", batch.OutputOptions()).items[0].to_dict()
+    assert item["notes"] == []
+    plain = batch.run_images(est, [STREET], tmp_path / "c", batch.OutputOptions()).items[0].to_dict()
+    assert plain["intrinsics"] is None and plain["frames"] == 0        # every key there, null without --pointcloud
     video = tmp_path / "clip.avi"
     w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (160, 120))
     for _ in range(2):

@@ -406,22 +406,15 @@ class ItemResult:
     intrinsics: Optional[Dict[str, float]] = None  # the point cloud's camera {fx, fy, cx, cy}
 
     def to_dict(self) -> Dict[str, Any]:
-        d = {"input": self.input, "ok": self.ok, "outputs": self.outputs, "error": self.error,
-             "files": self.files}
-        if self.notes:
-            d["notes"] = self.notes
-        if self.size_hw is not None:
-            d["size_hw"] = list(self.size_hw)
-        if self.frames:
-            d["frames"] = self.frames
-        if self.depth_min_m is not None:
-            d["depth_min_m"] = round(self.depth_min_m, 4)
-            d["depth_max_m"] = round(self.depth_max_m, 4)
-        if self.intrinsics is not None:
-            d["intrinsics"] = self.intrinsics
-        if self.timings_ms:
-            d["timings_ms"] = {k: round(v, 3) for k, v in self.timings_ms.items()}
-        return d
+        """Every key always there (null, 0, [] or {} where it does not apply: the size of an input
+        that was not read, the frames of an image, the intrinsics without --pointcloud)."""
+        return {"input": self.input, "ok": self.ok, "outputs": self.outputs, "error": self.error,
+                "files": self.files, "notes": list(self.notes),
+                "size_hw": list(self.size_hw) if self.size_hw is not None else None, "frames": self.frames,
+                "depth_min_m": round(self.depth_min_m, 4) if self.depth_min_m is not None else None,
+                "depth_max_m": round(self.depth_max_m, 4) if self.depth_max_m is not None else None,
+                "intrinsics": self.intrinsics,
+                "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()}}
 
 
 # An input with a side under this fraction of the network's is upsampled so much that the depth
