@@ -498,6 +498,9 @@ def _reference_weights(card: ModelCard, weights: Optional[Union[str, Path]], mod
                                     ", ".join("%s has sha256 %s..." % (p, got[:12]) for p, got in sums)))
             return match[0]
     else:
+        if card.checkpoint is None and card.random_init_seed is not None:
+            raise UsageError("%s was exported with random weights (--random-init, seed %d), not from %s: leave out "
+                             "--weights (check rebuilds the seeded weights)" % (model_path, card.random_init_seed, weights))
         path = official.checkpoint_path(weights)
     if card.checkpoint_sha256:
         got = official.sha256_file(path)
