@@ -272,6 +272,12 @@ def run_benchmark(profile: Union[str, Path, Profile] = "host", *, model: Optiona
     target = _open_model(model, variant, dataset, weights, input_size)
     prec = _choose_precision(prof, choice, precision, target.precision)
     _prepare_model(target, choice, notify)
+    opset = target.card.opset if target.card is not None else None
+    if notify is not None and opset is not None and opset > prof.max_opset:
+        notify("%s is an opset %d graph; %s's TensorRT %s parses opsets up to %d, so the board cannot load it: "
+               "re-export it with `meter-edge export --profile %s`"
+               % (target.path.name if target.path else "the model", opset, prof.name, prof.tensorrt, prof.max_opset,
+                  prof.name))
     run = _BenchRun(prof=prof, device=device, on_board=on_board, choice=choice, threads=n_threads,
                     precision=prec, asked_precision=precision, runs=runs, warmup=warmup, budget=budget,
                     workspace=_trt_workspace(choice, budget))

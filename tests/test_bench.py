@@ -78,6 +78,20 @@ def test_threads_follow_the_profile_cores(tiny_model, tmp_path):
         run_benchmark("host", model=tiny_model, runs=1, threads=99)
 
 
+def test_a_graph_above_the_boards_opset_gets_a_note(tmp_path):
+    from meter_edge.onnx_export import export_onnx
+
+    opset17 = export_onnx("test", dataset="nyu", random_init=True, input_size=(64, 64), opset=17,
+                          output=tmp_path / "o17.onnx", gate=False).path
+    said = []
+    run_benchmark("jetson-nano", model=opset17, runs=1, warmup=0, notify=said.append)
+    assert said == ["o17.onnx is an opset 17 graph; jetson-nano's TensorRT 8.2.1 parses opsets up to 13, so the "
+                    "board cannot load it: re-export it with `meter-edge export --profile jetson-nano`"]
+    said.clear()
+    run_benchmark("jetson-orin-nano", model=opset17, runs=1, warmup=0, notify=said.append)   # parses 17
+    assert said == []
+
+
 def test_too_small_budget_fails(tiny_model, tmp_path):
     with pytest.raises(BudgetExceededError, match=r"went over the 10 MB budget of profile jetson-nano during "
                                                   r"model loading: choose a smaller variant"):
