@@ -14,7 +14,7 @@ HELP = """Benchmark a METER model the way trtexec reports it: warm-up, timed sin
 
 On a host this emulates the board: onnxruntime CPU with min(profile cores, cores here) threads, held to the profile's memory budget. These are host figures, not device fps. On a Jetson (detected) `--backend auto` uses TensorRT at the profile's precision.
 
-Without --model, --variant (default xxs, the paper's headline model) is exported once into $METER_EDGE_HOME/models (needs torch), with the official checkpoint when cached, else random init (speed does not depend on it).
+Without --model, --variant (default xxs, the paper's headline model) is the export of its official checkpoint that `infer --variant` uses: the one in $METER_EDGE_HOME/models, else the one `meter-edge export` wrote to ./export/ (the `file` line names it); where neither is there it is exported once into $METER_EDGE_HOME/models (needs torch), with the official checkpoint when cached, else random init (speed does not depend on it).
 
 Examples:
 
