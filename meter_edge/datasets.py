@@ -265,10 +265,22 @@ class FolderDataset(DepthDataset):
             raise UsageError("depth map %s stores 8-bit values%s, which have no default unit: pass --depth-scale, "
                              "the stored value per metre (25.5 if 0-255 spans 0-10 m)" % (path, typical))
 
+    def _check_same_kind(self, raw: np.ndarray, path: Path) -> None:
+        """One depth scale fits one kind of file: refuse a depth map stored otherwise (floats,
+        8-bit or 16-bit) than the first one read. DataError naming both files."""
+        kind = "floats" if raw.dtype.kind == "f" else "%d-bit values" % (8 * raw.dtype.itemsize)
+        first = getattr(self, "_first_kind", None)
+        if first is None:
+            self._first_kind = (kind, path)
+        elif first[0] != kind:
+            raise DataError("depth map %s stores %s, but %s stores %s: one --depth-scale cannot fit both; keep one "
+                            "kind of depth file in %s" % (path, kind, first[1], first[0], path.parent))
+
     def load_pair(self, pair):
         rgb_path, depth_path = pair
         raw = read_depth_raw(depth_path)
         self._check_unit(raw, depth_path)
+        self._check_same_kind(raw, depth_path)
         return read_rgb(rgb_path), depth_from_scaled(raw, self.depth_scale, depth_path, self.depth_dtypes), \
             str(rgb_path), str(depth_path)
 

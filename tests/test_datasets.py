@@ -123,9 +123,15 @@ def test_folder_with_depth_scale_and_npy(tmp_path):
         ds[1]
     ds = open_dataset(tmp_path, "folder", depth_scale=1.0)
     assert ds[1].depth_m[0, 0] == pytest.approx(1.5)
-    assert ds[0].depth_m[0, 0] == pytest.approx(2500.0)
+    # one scale cannot fit both kinds: the 16-bit millimetres would read as 2500 m (eval then
+    # dropped them as "no valid depth"), so the second kind is refused, naming both files
+    with pytest.raises(DataError, match=r"a\.png stores 16-bit values, but .*b\.npy stores floats: one "
+                                        r"--depth-scale cannot fit both; keep one kind of depth file in "):
+        ds[0]
     ds = open_dataset(tmp_path, "folder", depth_scale=1000.0)      # explicit millimetres: allowed
     assert ds[1].depth_m[0, 0] == pytest.approx(1.5 / 1000.0)
+    ds = open_dataset(tmp_path, "folder")
+    assert ds[0].depth_m[0, 0] == pytest.approx(2.5)                  # 16-bit first, with the default scale
 
 
 def test_folder_of_8bit_depth_needs_a_scale(tmp_path):
