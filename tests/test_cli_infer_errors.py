@@ -99,6 +99,25 @@ def test_a_wrong_input_size_on_a_cardless_model_is_named_as_the_flag(nyu_xxs_onn
                     "leave it out (the graph's size is used)" % bare)
 
 
+def test_a_cardless_graph_that_is_no_depth_model_is_named_so(tmp_path):
+    # an image-to-image graph at 8x8: "not a METER depth model" (as bench says), not a complaint
+    # about a model card it does not have
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+
+    g = helper.make_graph([helper.make_node("Relu", ["x"], ["y"])], "g",
+                          [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 8, 8])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 3, 8, 8])])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 13)])
+    m.ir_version = 7
+    onnx.save(m, str(tmp_path / "relu.onnx"))
+    out = tmp_path / "out"
+    line = refused(infer(IMG1, "--model", tmp_path / "relu.onnx", "--normalize", "unit", "--unit", "m", "-o", out),
+                   out=out)
+    assert line == ("%s answers with shape [1, 3, 8, 8], not a depth map [N, 1, h, w]: it is not a METER depth "
+                    "model" % (tmp_path / "relu.onnx"))
+
+
 # --- 2 and 7: intrinsics ---------------------------------------------------------------------
 
 @pytest.mark.parametrize("args,words", [

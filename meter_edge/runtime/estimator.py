@@ -52,6 +52,7 @@ class DepthEstimator:
             if card_options:
                 check_options_fit_card(card_options, embedded, str(model_path))
         if card is None and card_options is not None:
+            check_depth_graph(self.runner, str(model_path))  # no depth network: say so, not "bad card size"
             card = card_from_options(self.runner, **card_options)
             if card_options.get("input_size") is not None:
                 size_from = "--input-size"
