@@ -616,7 +616,8 @@ class NYUCSVDataset(DepthDataset):
                                 % (path, len(csvs)))
             path = csvs[0]
         if not path.is_file():
-            raise DataError("CSV list %s does not exist" % path)
+            raise DataError("CSV list %s does not exist: give the path of a DenseDepth list (e.g. data/nyu2_test.csv)"
+                            % path)
         self.csv_path = path
         self._lineno = {}  # type: Dict[Tuple[Path, Path], int]  # pair -> its line, for load errors
         bases = (path.parent, path.parent.parent)
@@ -640,7 +641,8 @@ class NYUCSVDataset(DepthDataset):
             line = self._lineno.get(pair)
             if line is None:
                 raise
-            raise DataError("%s (%s line %d)" % (exc, self.csv_path.name, line)) from None
+            raise DataError("%s (%s line %d): fix that line or restore the file" % (exc, self.csv_path.name, line)) \
+                from None
 
     def _load_pair(self, pair):
         rgb_path, depth_path = pair
@@ -692,7 +694,8 @@ class KITTIDataset(DepthDataset):
         list_file = Path(list_file)
         if not list_file.is_file():
             raise DataError("file list %s %s" % (list_file, "is a folder: give the list file in it"
-                                                 if list_file.is_dir() else "does not exist"))
+                                                 if list_file.is_dir() else "does not exist: give --list the path "
+                                                 "of an Eigen split list (e.g. eigen_test_files_with_gt.txt)"))
         self.list_file = list_file
         self.depth_root = Path(depth_root) if depth_root is not None else self.root
         self._depth_root_given = depth_root is not None

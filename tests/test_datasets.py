@@ -221,7 +221,7 @@ def test_nyu_csv_densedepth_layout(tmp_path):
                                    "data/nyu2_test/00000_colors.png,data/nyu2_test/00001_depth.png\n")
     gaps = open_dataset(data / "gaps.csv", "nyu-csv")
     assert gaps[0].depth_m[0, 0] == pytest.approx(3.21)
-    with pytest.raises(DataError, match=r"^depth map .*00001_depth.png does not exist \(gaps.csv line 3\)$"):
+    with pytest.raises(DataError, match=r"^depth map .*00001_depth.png does not exist \(gaps.csv line 3\): fix that line or restore the file$"):
         gaps[1]
 
 
