@@ -532,6 +532,11 @@ def _card_from_weights(weights: Optional[Union[str, Path]], runner: Any, model_p
                              "exported from (e.g. --weights nyu-xxs), or re-export it with `meter-edge export`"
                              % model_path)
     if not weights_have_card(weights):
+        named = [c for c in official.OFFICIAL_CHECKPOINTS.values() if c.file == Path(str(weights)).name]
+        if named:  # the official file's name with another checksum: damaged, not foreign
+            raise ModelCardError("%s has the name of the official %s checkpoint but not its checksum (truncated or "
+                                 "changed): fetch it again with `meter-edge weights fetch %s` and pass that file, or "
+                                 "its name %s" % (weights, named[0].name, named[0].name, named[0].name))
         raise ModelCardError("%s has no meter-edge model card and %s is neither an official checkpoint nor one "
                              "from `meter-edge train` (with its %s), so the model's variant, dataset and "
                              "preprocessing are unknown: re-export it with `meter-edge export`"

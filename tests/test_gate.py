@@ -298,6 +298,13 @@ def test_check_model_without_a_card_takes_it_from_official_weights(xxs_model, tm
     stray.write_bytes(NYU_XXS.read_bytes()[:-1] + b"x")
     with pytest.raises(ModelCardError, match=r"not_official.pt is neither an official checkpoint nor one from `meter-edge train`.*re-export it"):
         gate.check_model(bare, weights=str(stray))
+    damaged = tmp_path / "copy" / NYU_XXS.name                  # the official file's name, truncated
+    damaged.parent.mkdir()
+    damaged.write_bytes(NYU_XXS.read_bytes()[:100000])
+    with pytest.raises(ModelCardError, match=r"^%s has the name of the official nyu-xxs checkpoint but not its "
+                                             r"checksum \(truncated or changed\): fetch it again with `meter-edge "
+                                             r"weights fetch nyu-xxs`" % re.escape(str(damaged))):
+        gate.check_model(bare, weights=str(damaged))
 
 
 def test_check_finds_the_cards_checkpoint_by_its_sha256(tmp_path, monkeypatch):
