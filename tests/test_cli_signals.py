@@ -137,3 +137,16 @@ def test_an_interrupted_folder_run_counts_the_inputs_it_was_given(nyu_xxs_onnx, 
         assert d["count"] == 300 and d["ok"] + d["failed"] == started and d["interrupted"] is True
     else:
         assert re.match(r"wrote %d of 300 inputs, %d images, " % (started, started), stdout.strip().splitlines()[-1])
+
+
+def test_an_interrupt_outside_a_commands_handler_is_one_line_and_130(monkeypatch, capsys):
+    # e.g. Ctrl-C just after `export` printed "gate PASSED" and returned: no traceback, status 130
+    import meter_edge.cli as cli
+
+    def interrupted(**kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "app", interrupted)
+    with pytest.raises(SystemExit) as exc:
+        cli.main()
+    assert exc.value.code == 130 and capsys.readouterr().err == "error: interrupted\n"

@@ -92,6 +92,9 @@ def main() -> None:
         sys.exit(2)
     try:
         rv = app(standalone_mode=False, prog_name="meter-edge")
+    except KeyboardInterrupt:  # outside a command's own handler (parsing, or just after it returned)
+        sys.stderr.write("error: interrupted\n")
+        sys.exit(130)
     except SystemExit as exc:
         # click exits 1 when stdout's reader went away (`| head`); 1 means a failed gate or a
         # failed input here, so say it as a shell says SIGPIPE instead
