@@ -147,6 +147,10 @@ def test_an_interrupt_outside_a_commands_handler_is_one_line_and_130(monkeypatch
         raise KeyboardInterrupt
 
     monkeypatch.setattr(cli, "app", interrupted)
-    with pytest.raises(SystemExit) as exc:
-        cli.main()
+    before = signal.getsignal(signal.SIGTERM)       # main() installs its SIGTERM handler: put it back
+    try:
+        with pytest.raises(SystemExit) as exc:
+            cli.main()
+    finally:
+        signal.signal(signal.SIGTERM, before)
     assert exc.value.code == 130 and capsys.readouterr().err == "error: interrupted\n"
