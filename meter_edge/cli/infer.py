@@ -24,9 +24,9 @@ The model: --model FILE.onnx (exported by `meter-edge export`; its card says how
 or --variant/--dataset, which uses the export of the official checkpoint in
 $METER_EDGE_HOME/models/ (the one `bench --variant` uses; or what `meter-edge export` wrote to
 ./export/), exporting it into the cache first on a host with torch. An ONNX file without a card
-needs --normalize and --unit (and --input-size when its graph's size is dynamic); a file with a
-card refuses them (and --dataset)
-unless they say what its card says. --depth-cap overrides either.
+needs --dataset nyu|kitti (fed and read as that dataset's official models), or --normalize and
+--unit (and --input-size when its graph's size is dynamic); a file with a card refuses them (and
+--dataset) unless they say what its card says. --depth-cap overrides either.
 
 Exit codes: 0 all written; 1 some inputs failed (unreadable, or their outputs could not be
 written, e.g. a full disk: reported, skipped; the others written); 2 no input written

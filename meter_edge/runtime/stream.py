@@ -37,7 +37,7 @@ STREAM_SESSION_CONFIG = {"session.intra_op.allow_spinning": "0"}
 def stream_threads() -> int:
     """Default intra-op threads in stream mode: all CPUs but one, which the decode/preprocess and
     postprocess/write threads need (benchmarks/stream.md: on 2 CPUs, 1 inference thread gives the
-    highest stream fps, 0.87x the bare model's with no sink and 0.84x writing a video)."""
+    highest stream fps, 0.95x the bare model's with no sink and 0.86x writing a video, paired)."""
     from .backends import default_threads
 
     return max(1, default_threads() - 1)
