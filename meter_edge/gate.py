@@ -498,9 +498,6 @@ def _reference_weights(card: ModelCard, weights: Optional[Union[str, Path]], mod
                                     ", ".join("%s has sha256 %s..." % (p, got[:12]) for p, got in sums)))
             return match[0]
     else:
-        if card.checkpoint is None and card.random_init_seed is not None:
-            raise UsageError("%s was exported with random weights (--random-init, seed %d), not from %s: leave out "
-                             "--weights (check rebuilds the seeded weights)" % (model_path, card.random_init_seed, weights))
         path = official.checkpoint_path(weights)
     if card.checkpoint_sha256:
         got = official.sha256_file(path)
@@ -583,6 +580,9 @@ def _torch_reference(card: ModelCard, weights_path: Optional[Path], model_path: 
                               "METER-%s checkpoint (the one it was exported from)"
                               % (weights if weights is not None else exc.source, exc.found, model_path, exc.wanted,
                                  exc.wanted)) from None
+    if card.checkpoint is None and card.random_init_seed is not None:  # weights of the right variant, still not its
+        raise UsageError("%s was exported with random weights (--random-init, seed %d), not from %s: leave out "
+                         "--weights (check rebuilds the seeded weights)" % (model_path, card.random_init_seed, weights))
     return torch_reference_fn(reference_module(model, card))
 
 

@@ -167,11 +167,13 @@ def test_a_random_init_export_is_rechecked_from_its_seed(tmp_path):
     assert out.exit_code == 0, out.output
     d = json.loads(out.stdout)
     assert d["passed"] and d["card"]["random_init_seed"] == 7
-    # --weights on such a file contradicts its card: refused, not a failed gate that reads as a bad export
-    out = runner.invoke(app, ["check", str(res.path), "--weights", str(NYU_XXS)])
+    # --weights of the same variant on such a file contradicts its card: refused, not a failed gate
+    # that reads as a bad export (weights of another variant get the variant's message first)
+    xxs = export_onnx("xxs", random_init=True, seed=7, input_size=(64, 64), output=tmp_path / "x.onnx", gate=False)
+    out = runner.invoke(app, ["check", str(xxs.path), "--weights", str(NYU_XXS)])
     assert out.exit_code == 2
     _one_error_line(out, "%s was exported with random weights (--random-init, seed 7), not from %s: leave out "
-                    "--weights" % (res.path, NYU_XXS))
+                    "--weights" % (xxs.path, NYU_XXS))
     # Another seed is another function: a card that says so fails the comparison.
     onnx = pytest.importorskip("onnx")
     from meter_edge.cards import CARD_METADATA_KEY
