@@ -651,13 +651,21 @@ def _card_for(cfg: TrainConfig, variant: str, data_dataset: str, state: Optional
     return card, notes
 
 
+# dataset_options that name files of --data itself, not of a --val-data set
+DATA_PATH_OPTIONS = ("list_file",)
+
+
 def _split_data(cfg: TrainConfig, data: DepthDataset, fmt_name: str, card: ModelCard,
                 notes: List[str]) -> Tuple[List[int], DepthDataset]:
     """(the training pairs' indices into ``data``, the validation set), one pair of each read and
     checked for valid depth; a single pair that validates on itself is noted in ``notes``."""
     if cfg.val_data is not None:
         val_fmt = get_format(cfg.val_format or cfg.format).name
-        val_data = open_dataset(cfg.val_data, val_fmt, **(cfg.dataset_options if val_fmt == fmt_name else {}))
+        # --data's own list (KITTI's --list) is not the validation set's: it finds its own (a
+        # folder with one list, or the list file itself). --depth-root, KITTI's annotated-depth
+        # folder with train/ and val/, serves both.
+        shared = {k: v for k, v in cfg.dataset_options.items() if k not in DATA_PATH_OPTIONS}
+        val_data = open_dataset(cfg.val_data, val_fmt, **(shared if val_fmt == fmt_name else {}))
         train_idx = list(range(len(data)))
     else:
         fraction = DEFAULT_VAL_FRACTION if cfg.val_fraction is None else cfg.val_fraction

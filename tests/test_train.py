@@ -1017,3 +1017,34 @@ def test_resume_of_a_single_pair_run_from_a_moved_folder(tmp_path):
     assert load_resume_state(first.resume_path, "test")["run"]["pairs"]["count"] == 1
     r = train(_cfg(tmp_path / "s.pt", data=str(folders[1]), epochs=2, batch_size=None, resume=True, **kw))
     assert [h["epoch"] for h in r.history] == [2]
+
+
+def test_a_kitti_val_data_reads_its_own_list_not_the_training_one(tmp_path):
+    """--list names --data's frames; a --val-data folder (or list file) brings its own list, and
+    --depth-root (KITTI's annotated depth, train/ and val/) serves both."""
+    from meter_edge.cards import official_card
+    from meter_edge.train import _split_data
+
+    drive = "2011_09_26/2011_09_26_drive_0002_sync"
+    gt = tmp_path / "gt" / "train" / "2011_09_26_drive_0002_sync" / "proj_depth" / "groundtruth" / "image_02"
+    for frame in (69, 70, 71):
+        rgb = np.random.default_rng(frame).integers(0, 256, (12, 40, 3), dtype=np.uint8)
+        (tmp_path / "raw" / drive / "image_02" / "data").mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(tmp_path / "raw" / drive / "image_02" / "data" / ("%010d.png" % frame)), rgb)
+        depth = np.zeros((12, 40), np.uint16)
+        depth[6:, ::3] = 256 * 20
+        gt.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(gt / ("%010d.png" % frame)), depth)
+    (tmp_path / "train.txt").write_text("%s 69 l\n%s 70 l\n" % (drive, drive))
+    val = tmp_path / "val"
+    val.mkdir()
+    (val / "2011_09_26").symlink_to(tmp_path / "raw" / "2011_09_26")
+    (val / "val.txt").write_text("%s 71 l\n" % drive)
+    options = {"list_file": str(tmp_path / "train.txt"), "depth_root": str(tmp_path / "gt")}
+    data = open_dataset(tmp_path / "raw", "kitti", **options)
+    card = official_card("xxs", "kitti")
+    for val_data in (val, val / "val.txt"):
+        cfg = TrainConfig(data=str(tmp_path / "raw"), format="kitti", variant="xxs", output=str(tmp_path / "o.pt"),
+                          batch_size=1, val_data=str(val_data), dataset_options=options)
+        train_idx, held = _split_data(cfg, data, "kitti", card, [])
+        assert train_idx == [0, 1] and len(held) == 1 and held.names == [data.names[0].replace("69", "71")]

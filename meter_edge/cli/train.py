@@ -91,7 +91,8 @@ def register(app: typer.Typer) -> None:
                                                  "card's while their dataset is kept, else the dataset's, "
                                                  "192x256 NYU, 192x636 KITTI; on --resume the run's)."),
         val_data: Optional[Path] = typer.Option(None, "--val-data", help="Separate validation data (on "
-                                                "--resume the run's)."),
+                                                "--resume the run's). kitti: a folder holding one list, or the "
+                                                "list file (--list is --data's; --depth-root serves both)."),
         val_format: Optional[Format] = typer.Option(None, "--val-format", help="Format of --val-data "
                                                     "(default: --format)."),
         val_fraction: Optional[float] = typer.Option(None, "--val-fraction", help="Hold out this fraction of "
