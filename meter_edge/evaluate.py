@@ -145,6 +145,9 @@ def evaluate(dataset: DepthDataset, predictor: Callable[[np.ndarray], np.ndarray
     limit = whole_number(limit, "--limit") if limit is not None else None
     if not cap_m > min_m >= 0:
         raise UsageError("evaluation needs cap > min >= 0 (metres), got cap %r, min %r" % (cap_m, min_m))
+    if min_m == 0:  # predictions are clamped to [min, cap]: a 0 makes log(pred) infinite
+        raise UsageError("evaluation needs a minimum depth above 0 m: at 0 the log metrics (RMSE log, log10) are "
+                         "infinite; use e.g. 0.001")
     crop_mask((1, 1), crop)  # validates the crop name before any work
     n = len(dataset) if limit is None else min(len(dataset), int(limit))
     if n <= 0:
@@ -236,7 +239,10 @@ def _check_protocol(cap_m: Optional[float], min_m: Optional[float], limit: Optio
     if cap_m is not None and not (math.isfinite(cap_m) and cap_m > 0):
         raise UsageError("--cap %g is not a depth cap: pass metres, e.g. --cap 10 (NYU) or --cap 80 (KITTI)" % cap_m)
     if min_m is not None and not (math.isfinite(min_m) and min_m >= 0):
-        raise UsageError("--min-depth %g is not a depth: pass metres >= 0, e.g. --min-depth 0.001" % min_m)
+        raise UsageError("--min-depth %g is not a depth: pass metres above 0, e.g. --min-depth 0.001" % min_m)
+    if min_m == 0:
+        raise UsageError("--min-depth 0 makes the log metrics (RMSE log, log10) infinite (predictions are clamped to "
+                         "it): pass a positive floor, e.g. --min-depth 0.001")
     if cap_m is not None and min_m is not None and not cap_m > min_m:
         raise UsageError("--cap %g must be above --min-depth %g (metres)" % (cap_m, min_m))
     if limit is not None and limit < 1:

@@ -236,6 +236,9 @@ def test_cli_refuses_options_of_the_other_runtime(tmp_path):
         (["--model", tmp_path], "model %s is a folder, not a model file: pass the .onnx file inside it" % tmp_path),
         (["--model", model, "--cap", "-1"], "--cap -1 is not a depth cap: pass metres"),
         (["--model", model, "--cap", "1", "--min-depth", "2"], "--cap 1 must be above --min-depth 2 (metres)"),
+        (["--model", model, "--min-depth", "0"], "--min-depth 0 makes the log metrics (RMSE log, log10) infinite "
+                                                 "(predictions are clamped to it): pass a positive floor"),
+        (["--model", model, "--min-depth", "-1"], "--min-depth -1 is not a depth: pass metres above 0"),
         (["--model", model, "--limit", "0"], "--limit 0 evaluates nothing: pass at least 1"),
         (["--model", model, "--overwrite"], "--overwrite replaces an existing --per-image file: add --per-image"),
         (["--model", model, "--per-image", tmp_path / "rows.txt"], "must end in .csv or .json"),
@@ -400,6 +403,8 @@ def test_predictions_are_clamped_once_to_the_evaluation_cap(tmp_path):
         assert "clamped once to [min, cap]" in rep.protocol["prediction"]
     with pytest.raises(UsageError, match=r"^evaluation needs cap > min >= 0 \(metres\), got cap 10\.0, min -1\.0$"):
         evaluate(ds, TorchPredictor(card, model=model), cap_m=10.0, min_m=-1.0, limit=1)
+    with pytest.raises(UsageError, match=r"^evaluation needs a minimum depth above 0 m: at 0 the log metrics"):
+        evaluate(ds, TorchPredictor(card, model=model), cap_m=10.0, min_m=0.0, limit=1)
     # the ONNX path hands the same raw metres to the evaluator
     torch.save(model.state_dict(), str(tmp_path / "big.pt"))
     onnx_path = export_onnx("test", dataset="nyu", weights=str(tmp_path / "big.pt"), input_size=(64, 64),

@@ -76,7 +76,7 @@ def register(app: typer.Typer) -> None:
                                             "KITTI crop), nyu (Eigen's NYU crop), none (default: garg for kitti, "
                                             "nyu for nyu-mat/nyu-csv, else none)."),
         cap: Optional[float] = typer.Option(None, "--cap", help="Depth cap in metres (default: card's, 10 or 80)."),
-        min_depth: Optional[float] = typer.Option(None, "--min-depth", help="Minimum depth in metres (default 0.001)."),
+        min_depth: Optional[float] = typer.Option(None, "--min-depth", help="Minimum depth in metres, above 0 (default 0.001)."),
         limit: Optional[int] = typer.Option(None, "--limit", help="Evaluate only the first N images."),
         depth_scale: Optional[float] = typer.Option(None, "--depth-scale",
                                                     help="Stored depth value per metre, positive "
