@@ -16,6 +16,18 @@ class LossWeights:
     lambda2: float = 100.0
     lambda3: float = 100.0
 
+    def __post_init__(self):
+        import math
+
+        values = (self.lambda1, self.lambda2, self.lambda3)
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
+            raise UsageError("loss weights must be finite numbers, got %r" % (values,))
+        if not self.lambda1 > 0:
+            raise UsageError("loss weight lambda1 divides the gradient term: it must be positive, got %r" % self.lambda1)
+        if self.lambda2 < 0 or self.lambda3 < 0:
+            raise UsageError("loss weights lambda2 and lambda3 scale the normal and SSIM terms: they must be 0 or "
+                             "more, got %r and %r" % (self.lambda2, self.lambda3))
+
 
 def default_loss_weights(unit: str) -> LossWeights:
     """The paper's weights for a training unit ("m", "dm", "cm", "mm"); UsageError otherwise."""

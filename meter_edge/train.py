@@ -385,6 +385,14 @@ def _check_config(cfg: TrainConfig) -> None:
         raise UsageError("--weights starts a new run from a checkpoint; --resume continues one: give only one")
     if cfg.workers < 0:
         raise UsageError("--workers must be 0 or more")
+    if cfg.seed is not None and not 0 <= cfg.seed < 2 ** 32:
+        raise UsageError("--seed must be in 0..%d, got %d" % (2 ** 32 - 1, cfg.seed))
+    if cfg.weight_decay is not None and not (math.isfinite(cfg.weight_decay) and cfg.weight_decay >= 0):
+        raise UsageError("the weight decay must be 0 or more, got %r" % cfg.weight_decay)
+    if cfg.lr_gamma is not None and not (math.isfinite(cfg.lr_gamma) and cfg.lr_gamma > 0):
+        raise UsageError("the lr gamma must be positive, got %r" % cfg.lr_gamma)
+    if cfg.betas is not None and not (len(cfg.betas) == 2 and all(0 <= float(b) < 1 for b in cfg.betas)):
+        raise UsageError("Adam's betas must be two numbers in [0, 1), got %r" % (cfg.betas,))
     if cfg.val_crop is not None:
         crop_mask((1, 1), cfg.val_crop)  # an unknown crop is refused before any data is opened
 

@@ -8,7 +8,13 @@ from .errors import UsageError
 
 def whole_number(value: Any, option: str) -> int:
     """``value`` as an int: an int, an integral float (5.0) or a string of one ("5"); not a bool."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return value                      # exactly, also beyond float's 2**53
     if not isinstance(value, bool):
+        try:
+            return int(str(value).strip())  # "5", also a long one, exactly
+        except ValueError:
+            pass
         try:
             f = float(value)
             if f.is_integer():

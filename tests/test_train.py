@@ -1048,3 +1048,32 @@ def test_a_kitti_val_data_reads_its_own_list_not_the_training_one(tmp_path):
                           batch_size=1, val_data=str(val_data), dataset_options=options)
         train_idx, held = _split_data(cfg, data, "kitti", card, [])
         assert train_idx == [0, 1] and len(held) == 1 and held.names == [data.names[0].replace("69", "71")]
+
+
+@pytest.mark.parametrize("change,words", [
+    (dict(seed=-1), "--seed must be in 0..4294967295, got -1"),
+    (dict(seed=2 ** 64 - 1), "--seed must be in 0..4294967295, got 18446744073709551615"),
+    (dict(betas=(0.9, 1.5)), "Adam's betas must be two numbers in [0, 1), got (0.9, 1.5)"),
+    (dict(weight_decay=-1.0), "the weight decay must be 0 or more, got -1.0"),
+    (dict(lr_gamma=0.0), "the lr gamma must be positive, got 0.0"),
+])
+def test_optimizer_and_seed_values_are_one_line_before_the_data(tmp_path, monkeypatch, change, words):
+    import meter_edge.train as train_mod
+
+    monkeypatch.setattr(train_mod, "open_dataset", lambda *a, **k: pytest.fail("opened the data before refusing"))
+    cfg = TrainConfig(data=str(tmp_path), format="folder", variant="test", output=str(tmp_path / "o.pt"), **change)
+    with pytest.raises(UsageError) as exc:
+        train(cfg)
+    assert str(exc.value) == words and list(tmp_path.iterdir()) == []
+
+
+def test_loss_weights_that_cannot_train_are_refused():
+    from meter_edge.loss_weights import LossWeights
+
+    with pytest.raises(UsageError, match=r"^loss weight lambda1 divides the gradient term: it must be positive, got 0$"):
+        LossWeights(0, 1, 1)
+    with pytest.raises(UsageError, match="lambda2 and lambda3 .* must be 0 or more, got -1 and 1"):
+        LossWeights(0.5, -1, 1)
+    with pytest.raises(UsageError, match="finite numbers"):
+        LossWeights(0.5, float("nan"), 1)
+    assert LossWeights(0.5, 0, 0).lambda2 == 0                       # a term switched off is allowed
