@@ -312,10 +312,11 @@ class TUMDataset(DepthDataset):
     """
 
     format_name = "tum"
+    default_scale = 5000.0
 
     def __init__(self, root: PathLike, depth_scale: Optional[float] = None, max_dt: float = 0.02):
         super().__init__(root)
-        self.depth_scale = check_depth_scale(depth_scale, 5000.0)
+        self.depth_scale = check_depth_scale(depth_scale, self.default_scale)
         _require_dir(self.root, "data folder")
         if (self.root / "rgb.txt").is_file() and (self.root / "depth.txt").is_file():
             rgbs = _read_tum_list(self.root / "rgb.txt")

@@ -1050,9 +1050,12 @@ def resolve_config(cfg: TrainConfig, run: Optional[Dict[str, Any]] = None) -> Tr
                          "run with another --output" % (cfg.format, run["format"], run["format"]))
     if "depth_scale" in run:
         given = cfg.dataset_options.get("depth_scale")
+        # a run on the format's default scale stored None: the default repeated is the same scale
+        default = getattr(get_format(cfg.format).reader, "default_scale", None)
+        ran_at = run["depth_scale"] if run["depth_scale"] is not None else default
         if given is None and run["depth_scale"] is not None:
             new["dataset_options"] = dict(cfg.dataset_options, depth_scale=run["depth_scale"])
-        elif given is not None and not _same(float(given), run["depth_scale"]):
+        elif given is not None and not (ran_at is not None and _same(float(given), ran_at)):
             raise UsageError("--depth-scale %g differs from the run being resumed (%s): drop --depth-scale, or start "
                              "a new run with another --output" % (float(given), run["depth_scale"] or "the format's default"))
     return replace(cfg, **new)

@@ -450,8 +450,9 @@ def test_resume_refuses_options_that_differ_from_the_run(tmp_path, monkeypatch):
             assert r.exit_code == 2 and len(err.splitlines()) == 1 and err.startswith("error: " + msg), r.output
     assert {p: p.read_bytes() for p in tmp_path.iterdir()} == files          # nothing written
     # Left out, or repeated unchanged, an option takes the run's value: batch 2 (not 128), 64x64,
-    # the 0.2 hold-out, and the lr where the schedule left it (5e-3 x 0.1 x 0.1 at epoch 3).
-    r = runner.invoke(app, resume + ["--lr", "5e-3", "--dataset", "nyu", "--json"])
+    # the 0.2 hold-out, and the lr where the schedule left it (5e-3 x 0.1 x 0.1 at epoch 3). The
+    # format's default depth scale (1000 for redwood), given now, is the run's too.
+    r = runner.invoke(app, resume + ["--lr", "5e-3", "--dataset", "nyu", "--depth-scale", "1000", "--json"])
     assert r.exit_code == 0, r.output
     log = [json.loads(l) for l in (tmp_path / "run.pt.log.jsonl").read_text().splitlines()]
     start = [l for l in log if l["event"] == "start"][-1]
