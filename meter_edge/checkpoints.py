@@ -11,7 +11,7 @@ from typing import Dict, Optional, Union
 import torch
 
 from . import weights as official
-from .errors import CheckpointError
+from .errors import CheckpointError, DamagedCheckpointError
 from .variants import VARIANTS
 
 
@@ -27,7 +27,7 @@ def load_safely(path: Union[str, Path]):
         raise CheckpointError("checkpoint %s does not exist: give a file path or an official name "
                               "such as nyu-xxs (see `meter-edge weights list`)" % p)
     if p.stat().st_size == 0:
-        raise CheckpointError("checkpoint %s is empty (0 bytes): download it again" % p)
+        raise DamagedCheckpointError("checkpoint %s is empty (0 bytes): download it again" % p)
     with open(str(p), "rb") as f:
         head = f.read(4)
     # torch.save writes a zip archive (PK..); older torch wrote a bare pickle (protocol 2+: 0x80).
@@ -47,8 +47,8 @@ def load_safely(path: Union[str, Path]):
         if "weights_only" in str(exc):
             raise CheckpointError("refusing %s: it is a pickle that would execute code; only plain state "
                                   "dicts are accepted" % p) from None
-        raise CheckpointError("%s is truncated or not a PyTorch checkpoint (%s): download it again"
-                              % (p, _first_sentence(first))) from None
+        raise DamagedCheckpointError("%s is truncated or not a PyTorch checkpoint (%s): download it again"
+                                     % (p, _first_sentence(first))) from None
 
 
 def _first_sentence(text: str, limit: int = 160) -> str:

@@ -20,7 +20,14 @@ class InputSizeError(UsageError):
 
 
 class CheckpointError(MeterEdgeError):
-    """A checkpoint that cannot be loaded: truncated, not a checkpoint, unsafe, wrong variant."""
+    """A checkpoint that cannot be loaded: truncated, not a checkpoint, unsafe, wrong variant.
+    ``damaged``: the file is empty or truncated (its fix is a new copy, not another file)."""
+
+    damaged = False
+
+
+class DamagedCheckpointError(CheckpointError):
+    damaged = True
 
 
 class WeightsNotFoundError(MeterEdgeError):

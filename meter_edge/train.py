@@ -307,7 +307,13 @@ def load_resume_state(path: Union[str, Path], variant: str) -> Dict[str, Any]:
     loading takes them too. Raises CheckpointError (missing, broken, other variant).
     """
     p = Path(path)
-    model_sd = load_checkpoint(p)  # validates the file and unwraps "model"
+    try:
+        model_sd = load_checkpoint(p)  # validates the file and unwraps "model"
+    except CheckpointError as exc:    # "download it again" is no advice for a resume file
+        if not exc.damaged:
+            raise
+        raise CheckpointError("resume file %s is empty or truncated: start the run again with --overwrite (its "
+                              "best checkpoint, if any, is kept until the new run's first)" % p) from None
     state = load_safely(p)
     if not isinstance(state, dict) or state.get("kind") != RESUME_KIND:
         raise CheckpointError("%s is not a meter-edge resume file: resume needs the <output>.resume file "

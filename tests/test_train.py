@@ -106,6 +106,19 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     assert [l["epoch"] for l in log if l["event"] == "epoch"] == [1, 2, 3]     # appended on resume
 
 
+def test_a_truncated_resume_file_says_to_start_over(tmp_path):
+    from meter_edge.errors import CheckpointError
+
+    broken = tmp_path / "r.pt.resume"
+    torch.save({"model": create_model("test").state_dict()}, str(broken))
+    broken.write_bytes(broken.read_bytes()[:20000])                 # cut short, as by a full disk
+    with pytest.raises(CheckpointError, match=r"^resume file %s is empty or truncated: start the run again with "
+                                              r"--overwrite" % re.escape(str(broken))):
+        load_resume_state(broken, "test")
+    with pytest.raises(CheckpointError, match="download it again"):    # a checkpoint keeps its own advice
+        create_model("test", weights=broken)
+
+
 def test_resume_file_of_an_older_version_is_checked_for_what_it_holds(tmp_path):
     # A resume file written before the run's settings were stored (no "run"): its dataset, input
     # size and the optimizer/scheduler state are still checked; the rest is taken as given.
