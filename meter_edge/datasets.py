@@ -32,7 +32,7 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Callable, Dict, List, Optional, Sequence, Set, Tuple, Union
 
 import numpy as np
 
@@ -321,13 +321,9 @@ class TUMDataset(DepthDataset):
         if (self.root / "rgb.txt").is_file() and (self.root / "depth.txt").is_file():
             rgbs = _read_tum_list(self.root / "rgb.txt")
             depths = _read_tum_list(self.root / "depth.txt")
-            if depths:
-                d_times = np.array([t for t, _ in depths])
-                for t, rel in rgbs:
-                    j = int(np.argmin(np.abs(d_times - t)))
-                    if abs(d_times[j] - t) <= max_dt:
-                        self.pairs.append((self.root / rel, self.root / depths[j][1]))
-                        self.names.append(Path(rel).stem)
+            for i, j in _associate([t for t, _ in rgbs], [t for t, _ in depths], max_dt):
+                self.pairs.append((self.root / rgbs[i][1], self.root / depths[j][1]))
+                self.names.append(Path(rgbs[i][1]).stem)
         else:
             rgb = next((self.root / n for n in ("rgb.png", "rgb.jpg") if (self.root / n).is_file()), None)
             if rgb is not None and (self.root / "depth.png").is_file():
@@ -340,6 +336,25 @@ class TUMDataset(DepthDataset):
         rgb_path, depth_path = pair
         raw = read_depth_raw(depth_path)
         return read_rgb(rgb_path), depth_from_scaled(raw, self.depth_scale, depth_path), str(rgb_path), str(depth_path)
+
+
+def _associate(a: Sequence[float], b: Sequence[float], max_dt: float) -> List[Tuple[int, int]]:
+    """One-to-one matches (i, j) of timestamps a[i] and b[j] at most ``max_dt`` apart, as TUM's
+    associate.py makes them: the closest candidate pairs first, each timestamp used once. In
+    the order of ``a``."""
+    order = np.argsort(np.asarray(b, dtype=np.float64)) if len(b) else np.zeros(0, np.int64)
+    bs = np.asarray(b, dtype=np.float64)[order] if len(b) else np.zeros(0)
+    candidates = []
+    for i, t in enumerate(a):
+        lo, hi = np.searchsorted(bs, t - max_dt, "left"), np.searchsorted(bs, t + max_dt, "right")
+        candidates.extend((abs(bs[k] - t), i, int(order[k])) for k in range(lo, hi))
+    used_a, used_b, matches = set(), set(), []  # type: Set[int], Set[int], List[Tuple[int, int]]
+    for _, i, j in sorted(candidates):
+        if i not in used_a and j not in used_b:
+            used_a.add(i)
+            used_b.add(j)
+            matches.append((i, j))
+    return sorted(matches)
 
 
 def read_text_lines(path: PathLike, what: str) -> List[str]:

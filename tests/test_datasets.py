@@ -178,6 +178,23 @@ def test_tum_sequence_associates_by_timestamp(tmp_path):
     assert ds[0].depth_m[0, 0] == pytest.approx(1.0) and ds[1].depth_m[0, 0] == pytest.approx(3.0)
 
 
+def test_tum_association_is_one_to_one_closest_first(tmp_path):
+    """As TUM's associate.py: two RGB frames near one depth frame do not share it; the closer one
+    gets it, and the other takes its own next-closest candidate if it has one."""
+    from meter_edge.datasets import _associate
+
+    assert _associate([1.000, 1.012, 2.000], [1.010], 0.02) == [(1, 0)]          # 1.012 is closer to 1.010
+    assert _associate([1.000, 1.012], [1.010, 0.995], 0.02) == [(0, 1), (1, 0)]  # each its own, b unsorted
+    assert _associate([], [1.0], 0.02) == [] and _associate([1.0], [], 0.02) == []
+    for t in ("1.000", "1.012"):
+        _write_rgb(tmp_path / "rgb" / ("%s.png" % t))
+    _write_depth(tmp_path / "depth" / "1.010.png", np.full((8, 10), 5000, np.uint16))
+    (tmp_path / "rgb.txt").write_text("1.000 rgb/1.000.png\n1.012 rgb/1.012.png\n")
+    (tmp_path / "depth.txt").write_text("1.010 depth/1.010.png\n")
+    ds = open_dataset(tmp_path, "tum")
+    assert ds.names == ["1.012"] and len(ds.pairs) == 1    # the depth frame is not duplicated
+
+
 def test_nyu_mat_through_h5py(tmp_path):
     h5py = pytest.importorskip("h5py")
     rng = np.random.default_rng(0)
