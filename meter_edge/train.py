@@ -665,8 +665,8 @@ def _card_for(cfg: TrainConfig, variant: str, data_dataset: str, state: Optional
     return card, notes
 
 
-# dataset_options that name files of --data itself, not of a --val-data set
-DATA_PATH_OPTIONS = ("list_file",)
+# dataset_options that pick --data's own pairs (KITTI's --list, nyu-mat's --indices), not a --val-data set's
+DATA_PATH_OPTIONS = ("list_file", "index_file")
 
 
 def _split_data(cfg: TrainConfig, data: DepthDataset, fmt_name: str, card: ModelCard,
@@ -675,9 +675,9 @@ def _split_data(cfg: TrainConfig, data: DepthDataset, fmt_name: str, card: Model
     checked for valid depth; a single pair that validates on itself is noted in ``notes``."""
     if cfg.val_data is not None:
         val_fmt = get_format(cfg.val_format or cfg.format).name
-        # --data's own list (KITTI's --list) is not the validation set's: it finds its own (a
-        # folder with one list, or the list file itself). --depth-root, KITTI's annotated-depth
-        # folder with train/ and val/, serves both.
+        # --data's own list (KITTI's --list, nyu-mat's --indices) is not the validation set's: a
+        # KITTI one finds its own (a folder with one list, or the list file itself).
+        # --depth-root, KITTI's annotated-depth folder with train/ and val/, serves both.
         shared = {k: v for k, v in cfg.dataset_options.items() if k not in DATA_PATH_OPTIONS}
         val_data = open_dataset(cfg.val_data, val_fmt, **(shared if val_fmt == fmt_name else {}))
         train_idx = list(range(len(data)))

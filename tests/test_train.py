@@ -1091,3 +1091,20 @@ def test_loss_weights_that_cannot_train_are_refused():
     with pytest.raises(UsageError, match="finite numbers"):
         LossWeights(0.5, float("nan"), 1)
     assert LossWeights(0.5, 0, 0).lambda2 == 0                       # a term switched off is allowed
+
+
+def test_train_takes_a_nyu_mat_subset_with_indices(tmp_path):
+    """--indices picks the images of --data (splits.mat's 1-based trainNdxs), as eval's does."""
+    h5py = pytest.importorskip("h5py")
+    rng = np.random.default_rng(0)
+    with h5py.File(str(tmp_path / "nyu_depth_v2_labeled.mat"), "w") as f:
+        f["images"] = rng.integers(0, 256, (4, 64, 64, 3), dtype=np.uint8).transpose(0, 3, 2, 1)
+        f["depths"] = rng.uniform(0.5, 9.0, (4, 64, 64)).astype(np.float32).transpose(0, 2, 1)
+    (tmp_path / "train_idx.txt").write_text("1\n3\n4\n")
+    r = _train_cli(tmp_path / "nyu_depth_v2_labeled.mat", tmp_path / "m.pt", "--indices", str(tmp_path / "train_idx.txt"),
+                   "--val-fraction", "0", "--json", fmt="nyu-mat")
+    assert r.exit_code == 0, r.output
+    start = [json.loads(l) for l in (tmp_path / "m.pt.log.jsonl").read_text().splitlines()][0]
+    assert start["train_pairs"] == 3 and start["val_pairs"] == 3
+    r = _train_cli(REDWOOD, tmp_path / "x.pt", "--indices", str(tmp_path / "train_idx.txt"), fmt="redwood")
+    assert r.exit_code == 2 and "does not take --indices" in r.stderr

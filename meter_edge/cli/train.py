@@ -110,6 +110,8 @@ def register(app: typer.Typer) -> None:
                                                     help="Stored depth value per metre (formats folder, icl, redwood, tum); "
                                                          "needed for float or 8-bit depth in folder."),
         list_file: Optional[Path] = typer.Option(None, "--list", help="kitti: the Eigen split file list."),
+        indices: Optional[Path] = typer.Option(None, "--indices", help="nyu-mat: text file of the images to train "
+                                               "on, 1-based as splits.mat's trainNdxs (the 795 training images)."),
         depth_root: Optional[Path] = typer.Option(None, "--depth-root",
                                                   help="kitti: ground-truth root folder (default: --data)."),
         as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
@@ -134,7 +136,7 @@ def register(app: typer.Typer) -> None:
             val_fraction=val_fraction, augment=augment, workers=workers, seed=seed,
             log=str(log) if log else None,
             dataset_options={k: v for k, v in (("depth_scale", depth_scale), ("list_file", list_file),
-                                               ("depth_root", depth_root)) if v is not None})
+                                               ("depth_root", depth_root), ("index_file", indices)) if v is not None})
         show = not quiet and not as_json
         try:
             if show and sys.stderr.isatty():
