@@ -237,6 +237,7 @@ class FolderDataset(DepthDataset):
         # Float depth carries no unit of its own (metres and millimetres are both common), so
         # the default scale (integer millimetres) is not applied to it silently.
         self.scale_given = depth_scale is not None
+        self._first_kind = None  # type: Optional[Tuple[str, Path]]  # the first depth map read: its kind, path
         _require_dir(self.root, "data folder")
         rgb_root, depth_root = self.root / rgb_dir, self.root / depth_dir
         expected = "%s/ and %s/ subfolders with files of the same name" % (rgb_dir, depth_dir)
@@ -269,7 +270,7 @@ class FolderDataset(DepthDataset):
         """One depth scale fits one kind of file: refuse a depth map stored otherwise (floats,
         8-bit or 16-bit) than the first one read. DataError naming both files."""
         kind = "floats" if raw.dtype.kind == "f" else "%d-bit values" % (8 * raw.dtype.itemsize)
-        first = getattr(self, "_first_kind", None)
+        first = self._first_kind
         if first is None:
             self._first_kind = (kind, path)
         elif first[0] != kind:

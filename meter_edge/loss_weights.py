@@ -1,5 +1,6 @@
 """The balanced loss's weights and their defaults per training unit (:mod:`meter_edge.loss`).
 Torch-free, so that `train --help` can name them on a device install."""
+import math
 from dataclasses import dataclass
 
 from .errors import UsageError
@@ -17,8 +18,6 @@ class LossWeights:
     lambda3: float = 100.0
 
     def __post_init__(self):
-        import math
-
         values = (self.lambda1, self.lambda2, self.lambda3)
         if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
             raise UsageError("loss weights must be finite numbers, got %r" % (values,))
